@@ -135,23 +135,23 @@ class DashParams:
     foot_offset: np.ndarray = _field(None, "(3,) [m] foot point in body frame at s = 0")
     # --- spring leg --------------------------------------------------------------------
     spring_stiffness: float = _field(
-        800.0,
-        "[N/m] elastic-tubing spring. Not in the paper: chosen so the stance half-period "
-        "pi*sqrt(m/k) ~ 0.2 s spans ~7 MPC knots and the static sag under the body weight "
-        "is ~2 cm of the 12 cm travel.",
+        1500.0,
+        "[N/m] elastic-tubing spring. Not in the paper: the stance half-period "
+        "pi*sqrt(m/k) ~ 0.14 s spans ~5 MPC knots, and with the travel below the leg "
+        "stores a passive 0.3 m drop (13 J) without bottoming out (21 J capacity).",
     )
     spring_damping: float = _field(
-        2.0,
+        3.0,
         "[N s/m] tubing hysteresis and pulley friction: damping ratio ~0.02 on the body "
         "mass, typical of latex tubing.",
     )
     spring_rest: float = _field(
-        -0.02,
-        "[m] spring rest position in the leg coordinate. -2 cm: a 16 N preload against the "
+        -0.01,
+        "[m] spring rest position in the leg coordinate. -1 cm: a 15 N preload against the "
         "extension stop, half the weight, so the leg sits on its stop in flight (a light "
-        "foot on a free spring would ring at ~12 Hz, beyond what a 0.03 s model resolves).",
+        "foot on a free spring would ring at ~16 Hz, beyond what a 0.03 s model resolves).",
     )
-    leg_travel: float = _field(0.12, "[m] compression stop; the extension stop is s = 0")
+    leg_travel: float = _field(0.15, "[m] compression stop; the extension stop is s = 0")
     # --- environment ---------------------------------------------------------------------
     friction: float = _field(0.8, "[-] Coulomb coefficient, rubber foot on a lab floor")
     gravity: float = _field(G0, "[m/s^2]")

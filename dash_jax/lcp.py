@@ -1,0 +1,301 @@
+"""Linear complementarity problems and their relaxed implicit gradients.
+
+Find z with  w = M z + q,  z >= 0,  w >= 0,  z . w = 0.
+
+Solvers (both pure, jittable and vmappable; pick one with `LCPConfig.method`):
+
+* Lemke's complementary pivoting with covering vector e = 1, a lexicographic ratio test
+  (anti-cycling) and a static pivot budget (`lax.while_loop`, forward only). The final
+  active set is polished by one linear solve, so residuals reach float64 round-off.
+* Projected Gauss-Seidel, optionally over-relaxed and warm-started, for a fixed number of
+  sweeps or until the residual is below a tolerance (`lax.while_loop`). Rows are visited
+  one at a time; a static `blocks` partition groups rows that must be solved together
+  (a contact's normal, friction and slack rows, whose slack row has a zero diagonal) and
+  each block is then solved exactly by Lemke given the others (block Gauss-Seidel).
+
+Gradients (`jax.custom_vjp`, Kim et al. 2025 as in the DASH paper, Sec. V-C): the
+backward pass classifies each row from the forward solution as active (z_i > w_i, so
+w_i = 0) or inactive (z_i = 0) and differentiates the reduced linear system
+    active i:   (dM z + M dz + dq)_i = 0,      inactive i:  dz_i = 0,
+the exact implicit-function gradient inside a contact mode. Rows flagged in `relax`
+(normal contacts, travel stops) use the relaxed complementarity z_i w_i = rho instead,
+w_i = rho / z_i, which adds rho / z_i^2 to the diagonal of the active system (the paper's
+"relaxed normal-force gradient"); the gradient then fades to zero continuously as a
+contact is about to break instead of jumping. Cotangents flow to M and q (and from
+there, through ordinary autodiff, to the state, the input and the parameters); none
+flow to rho, the relax mask or the warm start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class LCPStatus(enum.IntEnum):
+    SOLVED = 0
+    RAY_TERMINATION = 1  # Lemke: no blocking row; the LCP may have no solution
+    BUDGET_EXHAUSTED = 2  # pivot or sweep budget reached before convergence
+    NONFINITE = 3  # NaN/inf in the data
+
+
+class LCPSolution(NamedTuple):
+    """z (n,), w (n,) = M z + q, status (LCPStatus as int32), iterations (pivots or
+    sweeps, int32), residual: max(-min z, -min w, max |z_i w_i|)."""
+
+    z: jnp.ndarray
+    w: jnp.ndarray
+    status: jnp.ndarray
+    iterations: jnp.ndarray
+    residual: jnp.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class LCPConfig:
+    """Static solver settings (changing any field recompiles).
+
+    method: 'lemke' or 'pgs'. max_pivots: Lemke budget (None: 4 n + 10).
+    sweeps: PGS sweep budget. tolerance: PGS stops when the residual is below it (0 runs
+    all sweeps). omega: PGS over-relaxation in (0, 2). blocks: PGS row groups as
+    ((start, stop), ...) covering 0..n; None means one row each.
+    """
+
+    method: str = "lemke"
+    max_pivots: int | None = None
+    sweeps: int = 50
+    tolerance: float = 1e-12
+    omega: float = 1.0
+    blocks: tuple | None = None
+
+    def __post_init__(self):
+        if self.method not in ("lemke", "pgs"):
+            raise ValueError(f"LCPConfig.method must be 'lemke' or 'pgs', got {self.method!r}")
+        if self.max_pivots is not None and self.max_pivots < 1:
+            raise ValueError(f"LCPConfig.max_pivots must be >= 1, got {self.max_pivots!r}")
+        if self.sweeps < 1:
+            raise ValueError(f"LCPConfig.sweeps must be >= 1, got {self.sweeps!r}")
+        if not 0.0 < self.omega < 2.0:
+            raise ValueError(f"LCPConfig.omega must lie in (0, 2), got {self.omega!r}")
+        if self.tolerance < 0:
+            raise ValueError(f"LCPConfig.tolerance must be >= 0, got {self.tolerance!r}")
+
+
+def residual(M, q, z):
+    """Complementarity residual max(-min z, -min w, max |z_i w_i|) of a candidate z."""
+    w = M @ z + q
+    return jnp.maximum(jnp.maximum(jnp.max(-z), jnp.max(-w)), jnp.max(jnp.abs(z * w)))
+
+
+def _tie_tolerance(dtype):
+    return 1e3 * jnp.finfo(dtype).eps
+
+
+# --------------------------------------------------------------------------------------
+# Lemke
+# --------------------------------------------------------------------------------------
+def _lemke(M, q, max_pivots):
+    """Lemke's method on the tableau [I, -M, -e, q]. Returns (z, status, pivots)."""
+    n = q.shape[0]
+    dtype = q.dtype
+    tol = _tie_tolerance(dtype)
+    scale = 1.0 + jnp.max(jnp.abs(M)) + jnp.max(jnp.abs(q))
+    eye = jnp.eye(n, dtype=dtype)
+    tableau = jnp.concatenate([eye, -M, -jnp.ones((n, 1), dtype), q[:, None]], axis=1)
+    z0, rhs = 2 * n, 2 * n + 1
+
+    def pivot(T, r, col):
+        row = T[r] / T[r, col]
+        T = T - jnp.outer(T[:, col], row)
+        return T.at[r].set(row)
+
+    def ratio_row(T, col):
+        """Lexicographic minimum ratio test on column col; -1 if unbounded (ray)."""
+        c = T[:, col]
+        cand = c > tol * scale
+        safe = jnp.where(cand, c, 1.0)
+
+        def refine(k, cand):
+            key = jnp.where(k == 0, T[:, rhs], T[:, jnp.maximum(k - 1, 0)])
+            ratio = jnp.where(cand, key / safe, jnp.inf)
+            best = jnp.min(ratio)
+            keep = cand & (ratio <= best + tol * (1.0 + jnp.abs(best)))
+            return jnp.where(jnp.any(keep), keep, cand)
+
+        cand_final = jax.lax.fori_loop(0, n + 1, refine, cand)
+        r = jnp.argmax(cand_final)
+        return jnp.where(jnp.any(cand), r, -1)
+
+    # first pivot: z0 enters, the row of the most negative q leaves
+    r0 = jnp.argmin(q)
+    T0 = pivot(tableau, r0, z0)
+    basis0 = jnp.arange(n).at[r0].set(z0)
+    entering0 = n + r0  # complement of the leaving w_r0
+
+    def cond(state):
+        _, _, _, k, done, _ = state
+        return (~done) & (k < max_pivots)
+
+    def body(state):
+        T, basis, entering, k, done, status = state
+        r = ratio_row(T, entering)
+        ray = r < 0
+        r_safe = jnp.maximum(r, 0)
+        leaving = basis[r_safe]
+        T_new = pivot(T, r_safe, entering)
+        basis_new = basis.at[r_safe].set(entering)
+        finished = (~ray) & (leaving == z0)
+        next_entering = jnp.where(leaving < n, leaving + n, leaving - n)
+        T = jnp.where(ray, T, T_new)
+        basis = jnp.where(ray, basis, basis_new)
+        status = jnp.where(ray, LCPStatus.RAY_TERMINATION,
+                           jnp.where(finished, LCPStatus.SOLVED, status))
+        return T, basis, next_entering, k + 1, ray | finished, status
+
+    trivial = jnp.all(q >= 0)
+    init = (T0, basis0, entering0, jnp.int32(1), trivial,
+            jnp.int32(LCPStatus.BUDGET_EXHAUSTED))
+    T, basis, _, pivots, done, status = jax.lax.while_loop(cond, body, init)
+    is_z = (basis >= n) & (basis < 2 * n)
+    idx = jnp.where(is_z, basis - n, n)
+    z = jnp.zeros(n + 1, dtype).at[idx].set(jnp.where(is_z, T[:, rhs], 0.0))[:n]
+    z = jnp.where(trivial, jnp.zeros(n, dtype), z)
+    status = jnp.where(trivial, LCPStatus.SOLVED, status)
+    pivots = jnp.where(trivial, 0, pivots)
+    return jnp.maximum(z, 0.0), status.astype(jnp.int32), pivots.astype(jnp.int32)
+
+
+def _active_system(M, active, diag_extra=None):
+    """K with rows i active: M_i restricted to active columns; inactive: e_i."""
+    eye = jnp.eye(M.shape[0], dtype=M.dtype)
+    K = jnp.where(active[:, None], jnp.where(active[None, :], M, 0.0), eye)
+    if diag_extra is not None:
+        K = K + jnp.diag(diag_extra)
+    return K
+
+
+def _polish(M, q, z):
+    """Re-solve the active set of z exactly; keep the result only if still feasible."""
+    active = z > 0
+    K = _active_system(M, active)
+    zp = jnp.linalg.solve(K, jnp.where(active, -q, 0.0))
+    wp = M @ zp + q
+    scale = 1.0 + jnp.max(jnp.abs(q))
+    slack = 1e3 * jnp.finfo(q.dtype).eps * scale
+    ok = jnp.all(jnp.isfinite(zp)) & jnp.all(zp >= -slack) & jnp.all(
+        jnp.where(active, True, wp >= -slack))
+    return jnp.where(ok, jnp.maximum(zp, 0.0), z)
+
+
+# --------------------------------------------------------------------------------------
+# Projected Gauss-Seidel
+# --------------------------------------------------------------------------------------
+def _pgs(M, q, z_init, config: LCPConfig):
+    n = q.shape[0]
+    blocks = config.blocks if config.blocks is not None else tuple((i, i + 1) for i in range(n))
+    omega = config.omega
+
+    def sweep(z):
+        for start, stop in blocks:  # static: unrolled over the partition
+            if stop - start == 1:
+                i = start
+                zi = z[i] - (M[i] @ z + q[i]) / M[i, i]
+                z = z.at[i].set(jnp.maximum(0.0, (1 - omega) * z[i] + omega * zi))
+            else:
+                sl = slice(start, stop)
+                rest = q[sl] + M[sl] @ z - M[sl, sl] @ z[sl]
+                zb, _, _ = _lemke(M[sl, sl], rest, 4 * (stop - start) + 10)
+                z = z.at[sl].set((1 - omega) * z[sl] + omega * zb)
+        return z
+
+    def cond(state):
+        z, k, res = state
+        return (k < config.sweeps) & (res > config.tolerance)
+
+    def body(state):
+        z, k, _ = state
+        z = sweep(z)
+        return z, k + 1, residual(M, q, z)
+
+    z, k, res = jax.lax.while_loop(cond, body, (z_init, jnp.int32(0), jnp.asarray(jnp.inf,
+                                                                                 q.dtype)))
+    ok = (res <= config.tolerance) | (config.tolerance == 0)
+    status = jnp.where(ok, LCPStatus.SOLVED, LCPStatus.BUDGET_EXHAUSTED)
+    return z, status.astype(jnp.int32), k
+
+
+# --------------------------------------------------------------------------------------
+# differentiable entry point
+# --------------------------------------------------------------------------------------
+def _forward(config: LCPConfig, M, q, warm_start):
+    n = q.shape[0]
+    finite = jnp.all(jnp.isfinite(M)) & jnp.all(jnp.isfinite(q))
+    M_safe = jnp.where(finite, M, jnp.eye(n, dtype=M.dtype))
+    q_safe = jnp.where(finite, q, jnp.zeros_like(q))
+    if config.method == "lemke":
+        budget = config.max_pivots or 4 * n + 10
+        z, status, iters = _lemke(M_safe, q_safe, budget)
+        z = jnp.where(status == LCPStatus.SOLVED, _polish(M_safe, q_safe, z), z)
+    else:
+        z0 = jnp.where(jnp.all(jnp.isfinite(warm_start)), jnp.maximum(warm_start, 0.0), 0.0)
+        z, status, iters = _pgs(M_safe, q_safe, z0, config)
+    status = jnp.where(finite, status, LCPStatus.NONFINITE).astype(jnp.int32)
+    return z, status, iters
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _solve(config, M, q, rho, relax, warm_start):
+    return _forward(config, M, q, warm_start)
+
+
+def _solve_fwd(config, M, q, rho, relax, warm_start):
+    out = _forward(config, M, q, warm_start)
+    return out, (M, q, out[0], rho, relax, warm_start)
+
+
+def _solve_bwd(config, res, cotangents):
+    M, q, z, rho, relax, warm_start = res
+    z_bar = cotangents[0]
+    w = M @ z + q
+    active = z > w
+    tiny = jnp.finfo(z.dtype).tiny ** 0.25
+    extra = jnp.where(active & (relax > 0), rho / jnp.maximum(z, tiny) ** 2, 0.0)
+    K = _active_system(M, active, extra)
+    y = jnp.linalg.solve(K.T, z_bar)
+    q_bar = jnp.where(active, -y, 0.0)
+    q_bar = jnp.where(jnp.all(jnp.isfinite(q_bar)), q_bar, 0.0)
+    M_bar = jnp.outer(q_bar, z)
+    return (M_bar, q_bar, jnp.zeros_like(rho), jnp.zeros_like(relax),
+            jnp.zeros_like(warm_start))
+
+
+_solve.defvjp(_solve_fwd, _solve_bwd)
+
+
+def solve(M, q, config: LCPConfig = LCPConfig(), *, rho=0.0, relax=None,
+          warm_start=None) -> LCPSolution:
+    """Solve the LCP (M (n, n), q (n,)) with `config.method`; differentiable in M and q.
+
+    rho: relaxation of the rows flagged by `relax` ((n,) 0/1 mask, default none) in the
+    backward pass, see the module docstring. warm_start: (n,) initial z for PGS.
+    A NaN/inf in M or q gives status NONFINITE and z = 0, never NaN.
+    """
+    n = q.shape[-1]
+    if M.shape[-2:] != (n, n):
+        raise ValueError(f"LCP shapes: M {M.shape} does not match q {q.shape}")
+    if config.blocks is not None:
+        covered = [i for a, b in config.blocks for i in range(a, b)]
+        if covered != list(range(n)):
+            raise ValueError(f"LCPConfig.blocks {config.blocks} must partition 0..{n - 1}")
+    dtype = jnp.result_type(M, q, float)
+    M = jnp.asarray(M, dtype)
+    q = jnp.asarray(q, dtype)
+    relax = jnp.zeros(n, dtype) if relax is None else jnp.asarray(relax, dtype)
+    warm = jnp.zeros(n, dtype) if warm_start is None else jnp.asarray(warm_start, dtype)
+    z, status, iters = _solve(config, M, q, jnp.asarray(rho, dtype), relax, warm)
+    w = M @ z + q
+    return LCPSolution(z, w, status, iters, residual(M, q, jax.lax.stop_gradient(z)))
