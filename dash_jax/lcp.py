@@ -261,7 +261,15 @@ def _solve_bwd(config, res, cotangents):
     M, q, z, rho, relax, warm_start = res
     z_bar = cotangents[0]
     w = M @ z + q
-    active = z > w
+    # a row is active where z clearly dominates w; rows with z ~ w ~ 0 (e.g. unused
+    # friction directions while sticking) stay inactive, else K turns singular
+    floor = 10 * jnp.finfo(z.dtype).eps ** (2 / 3) * (1 + jnp.max(jnp.abs(z)))
+    active = (z > w) & (z > floor)
+    # an active variable whose row has no active coupling (a contact's slack eta with
+    # its normal and friction rows all open: eta is then not unique) carries no
+    # sensitivity; fixing it (dz_i = 0) keeps the reduced system regular
+    coupling = jnp.sum(jnp.abs(jnp.where(active[None, :], M, 0.0)), axis=1)
+    active = active & (coupling > floor * (1 + jnp.max(jnp.abs(M))))
     tiny = jnp.finfo(z.dtype).tiny ** 0.25
     extra = jnp.where(active & (relax > 0), rho / jnp.maximum(z, tiny) ** 2, 0.0)
     K = _active_system(M, active, extra)

@@ -1,0 +1,500 @@
+"""Generic iLQR / DDP trajectory optimisation in JAX (knows nothing of DASH).
+
+    min_U  sum_k l(x_k, u_k, k) + l_N(x_N)
+    s.t.   x_{k+1} = f(x_k, u_k, k),  x_0 given,  lb <= u_k <= ub,  g(x_k, u_k, k) <= 0
+
+Algorithm (one jittable function, vmappable over x0, the problem `data` and U):
+
+* Linearisation of all knots at once: `vmap` of `jax.jacrev` of the dynamics in the
+  tangent space (reverse mode, so dynamics with a `custom_vjp` such as the LCP work),
+  costs by autodiff (gradient and exact Hessian; the dynamics' second derivatives are
+  dropped: Gauss-Newton / iLQR).
+* Riccati backward pass with Levenberg-Marquardt regularisation mu on Quu, raised when
+  a Quu is not positive definite and lowered after successful steps.
+* Control bounds by a projected-Newton box QP at each knot (Tassa et al. 2014, as
+  Crocoddyl's BoxDDP): the feedback acts only on the free controls.
+* Feasibility-driven multiple shooting (FDDP, Mastalli et al. 2020): the trajectory may
+  carry defects f(x_k, u_k) (-) x_{k+1}; a step of length alpha closes a fraction alpha of
+  them, so warm starts with gaps are accepted. The line search evaluates all step
+  lengths in parallel (`vmap`) and takes the longest that passes the acceptance test.
+* Inequalities through an augmented-Lagrangian outer loop (multipliers and penalty),
+  reporting the largest violation.
+* Stops on expected improvement below `tolerance`, or after a fixed budget
+  (`tolerance=0` for real-time use). The inner loop is a `lax.while_loop` (forward only).
+
+A state space other than R^n (e.g. quaternions) is given by `difference(x1, x0) -> dx`
+and `retract(x, dx) -> x`; derivatives live in the tangent space of size `ndx`.
+
+Conventions: X: [N+1, nx], U: [N, nu], K: [N, nu, ndx], k: [N, nu].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class ILQRStatus(enum.IntEnum):
+    CONVERGED = 0
+    MAX_ITERATIONS = 1  # budget reached (the normal outcome of a real-time solve)
+    LINE_SEARCH_FAILED = 2  # no step length was accepted at the largest regularisation
+    NONFINITE = 3  # NaN/inf in the input or the derivatives; X and U are NaN
+
+
+def _euclidean_difference(x1, x0):
+    return x1 - x0
+
+
+def _euclidean_retract(x, dx):
+    return x + dx
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Description of an optimal control problem (static: the functions are hashed).
+
+    dynamics(x, u, k, data) -> x+; running_cost(x, u, k, data) -> scalar;
+    terminal_cost(x, data) -> scalar; constraints(x, u, k, data) -> (nc,) with g <= 0
+    wanted, evaluated at k = 0..N-1 (None for none). `data` is any pytree (references,
+    parameters, obstacles): it is traced, so it can be vmapped without recompiling.
+    horizon N; nx, nu sizes; ndx tangent size (default nx).
+    """
+
+    dynamics: Callable
+    running_cost: Callable
+    terminal_cost: Callable
+    horizon: int
+    nx: int
+    nu: int
+    ndx: int | None = None
+    constraints: Callable | None = None
+    difference: Callable = _euclidean_difference
+    retract: Callable = _euclidean_retract
+
+    @property
+    def tangent_size(self) -> int:
+        return self.nx if self.ndx is None else self.ndx
+
+
+@dataclasses.dataclass(frozen=True)
+class ILQRConfig:
+    """Static settings (changing one recompiles).
+
+    max_iterations: inner iterations per augmented-Lagrangian round; tolerance: stop when
+    the expected improvement and the defects are below it (0: run the whole budget);
+    mu_init/mu_min/mu_max/mu_factor: regularisation schedule; line_search: step lengths
+    tried in parallel, largest first; accept_ratio: Armijo fraction of the expected
+    improvement; box_iterations: projected-Newton iterations of the box QP;
+    al_iterations: outer rounds (1 = no constraints handling beyond penalty 0);
+    al_penalty, al_penalty_factor: initial penalty and its growth.
+    """
+
+    max_iterations: int = 50
+    tolerance: float = 1e-9
+    mu_init: float = 1e-6
+    mu_min: float = 1e-9
+    mu_max: float = 1e8
+    mu_factor: float = 10.0
+    line_search: tuple = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.01)
+    accept_ratio: float = 0.1
+    box_iterations: int = 10
+    al_iterations: int = 1
+    al_penalty: float = 10.0
+    al_penalty_factor: float = 10.0
+
+    def __post_init__(self):
+        if self.max_iterations < 1:
+            raise ValueError(f"ILQRConfig.max_iterations must be >= 1, got {self.max_iterations}")
+        if not self.line_search or max(self.line_search) > 1 or min(self.line_search) <= 0:
+            raise ValueError(f"ILQRConfig.line_search must hold steps in (0, 1], got "
+                             f"{self.line_search}")
+        if self.al_iterations < 1:
+            raise ValueError(f"ILQRConfig.al_iterations must be >= 1, got {self.al_iterations}")
+
+
+class ILQRSolution(NamedTuple):
+    """X [N+1, nx], U [N, nu], K [N, nu, ndx] feedback and k [N, nu] feed-forward of the
+    last backward pass; cost (objective without penalties); status (ILQRStatus, int32);
+    iterations (inner iterations in all); max_violation of g <= 0 (0 without
+    constraints); defect (largest remaining gap norm); expected_improvement of the last
+    step; multipliers [N, nc] of the constraints; mu (final regularisation)."""
+
+    X: jnp.ndarray
+    U: jnp.ndarray
+    K: jnp.ndarray
+    k: jnp.ndarray
+    cost: jnp.ndarray
+    status: jnp.ndarray
+    iterations: jnp.ndarray
+    max_violation: jnp.ndarray
+    defect: jnp.ndarray
+    expected_improvement: jnp.ndarray
+    multipliers: jnp.ndarray
+    mu: jnp.ndarray
+
+
+# --------------------------------------------------------------------------------------
+# small helpers
+# --------------------------------------------------------------------------------------
+def linearize(problem: Problem):
+    """A function (X, U, data) -> (A [N, ndx, ndx], B [N, ndx, nu]) of the dynamics'
+    tangent-space Jacobians at every knot, by vmap over jax.jacrev."""
+
+    def one(x, u, k, data):
+        def f(dx, du):
+            x_next = problem.dynamics(problem.retract(x, dx), u + du, k, data)
+            return problem.difference(x_next, x_ref)
+
+        x_ref = jax.lax.stop_gradient(problem.dynamics(x, u, k, data))
+        ndx = problem.tangent_size
+        dx0 = jnp.zeros(ndx, x.dtype)
+        return jax.jacrev(f, argnums=(0, 1))(dx0, jnp.zeros_like(u))
+
+    def all_knots(X, U, data):
+        ks = jnp.arange(problem.horizon)
+        return jax.vmap(one, (0, 0, 0, None))(X[:-1], U, ks, data)
+
+    return all_knots
+
+
+def _num_constraints(problem: Problem, x, u, data) -> int:
+    if problem.constraints is None:
+        return 0
+    return jax.eval_shape(lambda: problem.constraints(x, u, 0, data)).shape[0]
+
+
+def _augmented_running(problem: Problem, x, u, k, data, lam, penalty):
+    cost = problem.running_cost(x, u, k, data)
+    if problem.constraints is None:
+        return cost
+    g = problem.constraints(x, u, k, data)
+    shifted = jnp.maximum(0.0, lam + penalty * g)
+    return cost + (jnp.sum(shifted**2) - jnp.sum(lam**2)) / (2.0 * penalty)
+
+
+def _cost_terms(problem: Problem, X, U, data, lam, penalty):
+    """Derivatives of the augmented cost at every knot in the tangent space."""
+    ks = jnp.arange(problem.horizon)
+
+    def running(x, u, k, lam_k):
+        def l(dx, du):
+            return _augmented_running(problem, problem.retract(x, dx), u + du, k, data,
+                                      lam_k, penalty)
+
+        z = (jnp.zeros(problem.tangent_size, x.dtype), jnp.zeros_like(u))
+        (lx, lu) = jax.grad(l, argnums=(0, 1))(*z)
+        H = jax.hessian(l, argnums=(0, 1))(*z)
+        return lx, lu, H[0][0], H[1][1], H[1][0]
+
+    lx, lu, lxx, luu, lux = jax.vmap(running)(X[:-1], U, ks, lam)
+
+    def terminal(dx):
+        return problem.terminal_cost(problem.retract(X[-1], dx), data)
+
+    dx0 = jnp.zeros(problem.tangent_size, X.dtype)
+    return lx, lu, lxx, luu, lux, jax.grad(terminal)(dx0), jax.hessian(terminal)(dx0)
+
+
+def total_cost(problem: Problem, X, U, data, lam=None, penalty=1.0):
+    """Objective (with the augmented-Lagrangian terms where lam is given)."""
+    ks = jnp.arange(problem.horizon)
+    if lam is None:
+        run = jax.vmap(lambda x, u, k: problem.running_cost(x, u, k, data))(X[:-1], U, ks)
+    else:
+        run = jax.vmap(lambda x, u, k, l: _augmented_running(problem, x, u, k, data, l,
+                                                             penalty))(X[:-1], U, ks, lam)
+    return jnp.sum(run) + problem.terminal_cost(X[-1], data)
+
+
+def rollout(problem: Problem, x0, U, data):
+    """Single-shooting rollout X [N+1, nx] of U from x0."""
+
+    def body(x, uk):
+        u, k = uk
+        x_next = problem.dynamics(x, u, k, data)
+        return x_next, x_next
+
+    _, X = jax.lax.scan(body, x0, (U, jnp.arange(problem.horizon)))
+    return jnp.concatenate([x0[None], X])
+
+
+def box_qp(H, g, lower, upper, x0, iterations: int):
+    """min 1/2 x^T H x + g^T x  s.t. lower <= x <= upper, by projected Newton.
+
+    Returns (x, free mask, H_ff^-1 restricted to the free set as a dense matrix with zero
+    rows/cols on clamped entries). lax.fori_loop with a fixed count (differentiable).
+    """
+    n = g.shape[0]
+    eye = jnp.eye(n, dtype=H.dtype)
+
+    def objective(x):
+        return 0.5 * x @ H @ x + g @ x
+
+    def free_inverse(free):
+        Hf = jnp.where(free[:, None] & free[None, :], H, eye)
+        inv = jnp.linalg.inv(Hf)
+        return jnp.where(free[:, None] & free[None, :], inv, 0.0)
+
+    def body(_, x):
+        grad = g + H @ x
+        clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+        free = ~clamped
+        step = -free_inverse(free) @ grad
+        candidates = jnp.asarray([1.0, 0.5, 0.25, 0.1, 0.01], H.dtype)
+        trial = jnp.clip(x[None] + candidates[:, None] * step[None], lower, upper)
+        values = jax.vmap(objective)(trial)
+        best = jnp.argmin(values)
+        return jnp.where(values[best] < objective(x), trial[best], x)
+
+    x = jax.lax.fori_loop(0, iterations, body, jnp.clip(x0, lower, upper))
+    grad = g + H @ x
+    clamped = ((x <= lower + 1e-12) & (grad > 0)) | ((x >= upper - 1e-12) & (grad < 0))
+    free = ~clamped
+    return x, free, free_inverse(free)
+
+
+# --------------------------------------------------------------------------------------
+# backward and forward passes
+# --------------------------------------------------------------------------------------
+class _Backward(NamedTuple):
+    K: jnp.ndarray
+    k: jnp.ndarray
+    Vx: jnp.ndarray  # [N+1, ndx]
+    Vxx: jnp.ndarray  # [N+1, ndx, ndx]
+    Qu: jnp.ndarray
+    Quu: jnp.ndarray
+    ok: jnp.ndarray
+
+
+def _backward(A, B, terms, gaps, U, lower, upper, mu, k_prev, box_iterations):
+    lx, lu, lxx, luu, lux, lNx, lNxx = terms
+    nu = U.shape[1]
+
+    def step(carry, inputs):
+        Vx, Vxx, ok = carry
+        a, b, qx, qu, qxx, quu, qux, gap, u, k_warm = inputs
+        Vx_gap = Vx + Vxx @ gap
+        Qx = qx + a.T @ Vx_gap
+        Qu = qu + b.T @ Vx_gap
+        Qxx = qxx + a.T @ Vxx @ a
+        Quu = quu + b.T @ Vxx @ b
+        Qux = qux + b.T @ Vxx @ a
+        Quu_reg = 0.5 * (Quu + Quu.T) + mu * jnp.eye(nu, dtype=Quu.dtype)
+        pd = jnp.all(jnp.isfinite(jnp.linalg.cholesky(Quu_reg)))
+        kk, free, inv = box_qp(Quu_reg, Qu, lower - u, upper - u, k_warm, box_iterations)
+        KK = -inv @ Qux
+        Vx_new = Qx + KK.T @ Quu @ kk + KK.T @ Qu + Qux.T @ kk
+        Vxx_new = Qxx + KK.T @ Quu @ KK + KK.T @ Qux + Qux.T @ KK
+        Vxx_new = 0.5 * (Vxx_new + Vxx_new.T)
+        return (Vx_new, Vxx_new, ok & pd), (KK, kk, Vx_new, Vxx_new, Qu, Quu)
+
+    inputs = (A, B, lx, lu, lxx, luu, lux, gaps[1:], U, k_prev)
+    (Vx0, Vxx0, ok), (K, k, Vx, Vxx, Qu, Quu) = jax.lax.scan(
+        step, (lNx, lNxx, jnp.asarray(True)), inputs, reverse=True)
+    Vx = jnp.concatenate([Vx, lNx[None]])
+    Vxx = jnp.concatenate([Vxx, lNxx[None]])
+    ok = ok & jnp.all(jnp.isfinite(K)) & jnp.all(jnp.isfinite(k))
+    return _Backward(K, k, Vx, Vxx, Qu, Quu, ok)
+
+
+def _forward(problem: Problem, X, U, bw: _Backward, gaps, alpha, lower, upper, data):
+    """FDDP forward pass of step length alpha: returns (X_try, U_try)."""
+    x0 = problem.retract(X[0], alpha * gaps[0])
+
+    def body(x, inputs):
+        x_old, u, K, k, gap_next, kk = inputs
+        dx = problem.difference(x, x_old)
+        u_new = jnp.clip(u + alpha * k + K @ dx, lower, upper)
+        x_next = problem.retract(problem.dynamics(x, u_new, kk, data), (alpha - 1.0) * gap_next)
+        return x_next, (x_next, u_new)
+
+    inputs = (X[:-1], U, bw.K, bw.k, gaps[1:], jnp.arange(problem.horizon))
+    _, (Xn, Un) = jax.lax.scan(body, x0, inputs)
+    return jnp.concatenate([x0[None], Xn]), Un
+
+
+def _gaps(problem: Problem, x0, X, U, data):
+    """Defects [N+1, ndx]: gap_0 = x0 (-) X_0, gap_k+1 = f(X_k, U_k) (-) X_k+1."""
+    ks = jnp.arange(problem.horizon)
+    F = jax.vmap(lambda x, u, k: problem.dynamics(x, u, k, data))(X[:-1], U, ks)
+    g = jax.vmap(problem.difference)(F, X[1:])
+    return jnp.concatenate([problem.difference(x0, X[0])[None], g])
+
+
+def _expected(bw: _Backward, gaps, X, X_try, problem: Problem, alpha):
+    """FDDP expected cost decrease of a step alpha (Mastalli et al. 2020, Crocoddyl)."""
+    d1 = jnp.sum(jnp.einsum("ki,ki->k", bw.Qu, bw.k))
+    d2 = jnp.sum(jnp.einsum("ki,kij,kj->k", bw.k, bw.Quu, bw.k))
+    dg = -jnp.sum(jnp.einsum("ki,ki->k", bw.Vx, gaps))
+    dq = jnp.sum(jnp.einsum("ki,kij,kj->k", gaps, bw.Vxx, gaps))
+    dX = jax.vmap(problem.difference)(X_try, X)
+    dv = jnp.sum(jnp.einsum("ki,kij,kj->k", gaps, bw.Vxx, dX))
+    first = -(d1 + dg) + dv  # change in cost per unit alpha (negative = decrease)
+    second = d2 - dq - 2.0 * dv
+    return -(alpha * first + 0.5 * alpha**2 * second)  # expected decrease, > 0 is good
+
+
+class _State(NamedTuple):
+    X: jnp.ndarray
+    U: jnp.ndarray
+    K: jnp.ndarray
+    k: jnp.ndarray
+    cost: jnp.ndarray
+    mu: jnp.ndarray
+    iteration: jnp.ndarray
+    done: jnp.ndarray
+    failed: jnp.ndarray
+    expected: jnp.ndarray
+
+
+def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, penalty,
+           lower, upper):
+    lin = linearize(problem)
+    alphas = jnp.asarray(config.line_search, x0.dtype)
+
+    def merit(X, U):
+        return total_cost(problem, X, U, data, lam, penalty)
+
+    def cond(s: _State):
+        return (~s.done) & (s.iteration < config.max_iterations)
+
+    def body(s: _State):
+        gaps = _gaps(problem, x0, s.X, s.U, data)
+        A, B = lin(s.X, s.U, data)
+        terms = _cost_terms(problem, s.X, s.U, data, lam, penalty)
+
+        def try_mu(carry):
+            mu, _ = carry
+            bw = _backward(A, B, terms, gaps, s.U, lower, upper, mu, s.k,
+                           config.box_iterations)
+            return jnp.where(bw.ok, mu, mu * config.mu_factor), bw
+
+        def need_more(carry):
+            mu, bw = carry
+            return (~bw.ok) & (mu < config.mu_max)
+
+        bw0 = _backward(A, B, terms, gaps, s.U, lower, upper, s.mu, s.k,
+                        config.box_iterations)
+        mu, bw = jax.lax.while_loop(need_more, try_mu,
+                                    (jnp.where(bw0.ok, s.mu, s.mu * config.mu_factor), bw0))
+
+        trials = jax.vmap(lambda a: _forward(problem, s.X, s.U, bw, gaps, a, lower, upper,
+                                             data))(alphas)
+        costs = jax.vmap(merit)(*trials)
+        expected = jax.vmap(lambda a, Xt: _expected(bw, gaps, s.X, Xt, problem, a))(
+            alphas, trials[0])
+        decrease = s.cost - costs
+        feasible = jnp.max(jnp.linalg.norm(gaps, axis=1)) <= 1e-10
+        accept = jnp.isfinite(costs) & jnp.where(
+            expected >= 0, decrease >= config.accept_ratio * expected,
+            (~feasible) & (decrease >= 2.0 * expected))
+        accept = accept & bw.ok
+        any_ok = jnp.any(accept)
+        best = jnp.argmax(accept)  # alphas are ordered largest first
+        X_new = jnp.where(any_ok, trials[0][best], s.X)
+        U_new = jnp.where(any_ok, trials[1][best], s.U)
+        cost_new = jnp.where(any_ok, costs[best], s.cost)
+        exp_full = expected[0]
+        converged = bw.ok & feasible & (jnp.abs(exp_full) <= config.tolerance) & (
+            config.tolerance > 0)
+        mu_next = jnp.where(any_ok, jnp.maximum(mu / config.mu_factor, config.mu_min),
+                            mu * config.mu_factor)
+        failed = (~any_ok) & (mu_next > config.mu_max) & ~converged
+        return _State(X_new, U_new, bw.K, bw.k, cost_new, mu_next, s.iteration + 1,
+                      converged | failed, failed, exp_full)
+
+    state = state._replace(done=jnp.asarray(False), failed=jnp.asarray(False),
+                           cost=merit(state.X, state.U))
+    return jax.lax.while_loop(cond, body, state)
+
+
+def solve(problem: Problem, x0, U_init, data=None, config: ILQRConfig = ILQRConfig(),
+          X_init=None, multipliers=None) -> ILQRSolution:
+    """Optimise from x0 (nx,) with initial controls U_init [N, nu] (and optionally an
+    initial state trajectory X_init [N+1, nx] with defects, FDDP warm start).
+
+    Bounds come from `data` only through the problem's functions; control bounds are
+    given by `bounds(lower, upper)` in `config`-free form: pass them in `data`? No: use
+    `solve_box` for bounded controls. This entry point is unbounded.
+    """
+    inf = jnp.full((problem.nu,), jnp.inf, jnp.result_type(U_init))
+    return solve_box(problem, x0, U_init, -inf, inf, data, config, X_init, multipliers)
+
+
+def solve_box(problem: Problem, x0, U_init, lower, upper, data=None,
+              config: ILQRConfig = ILQRConfig(), X_init=None,
+              multipliers=None) -> ILQRSolution:
+    """`solve` with control bounds lower <= u_k <= upper ((nu,) arrays, may be traced)."""
+    N = problem.horizon
+    if U_init.shape != (N, problem.nu):
+        raise ValueError(f"U_init must have shape {(N, problem.nu)}, got {U_init.shape}")
+    if x0.shape != (problem.nx,):
+        raise ValueError(f"x0 must have shape {(problem.nx,)}, got {x0.shape}")
+    dtype = jnp.result_type(x0, U_init)
+    x0 = jnp.asarray(x0, dtype)
+    lower = jnp.broadcast_to(jnp.asarray(lower, dtype), (problem.nu,))
+    upper = jnp.broadcast_to(jnp.asarray(upper, dtype), (problem.nu,))
+    finite_in = jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(U_init))
+    U0 = jnp.clip(jnp.where(jnp.isfinite(U_init), U_init, 0.0), lower, upper)
+    x0_safe = jnp.where(finite_in, x0, jnp.zeros_like(x0))
+    if X_init is None:
+        X0 = rollout(problem, x0_safe, U0, data)
+    else:
+        X0 = jnp.where(jnp.isfinite(X_init), jnp.asarray(X_init, dtype), 0.0)
+    nc = _num_constraints(problem, X0[0], U0[0], data)
+    lam = jnp.zeros((N, nc), dtype) if multipliers is None else jnp.asarray(multipliers,
+                                                                             dtype)
+    ndx = problem.tangent_size
+    state = _State(X0, U0, jnp.zeros((N, problem.nu, ndx), dtype),
+                   jnp.zeros((N, problem.nu), dtype), jnp.asarray(jnp.inf, dtype),
+                   jnp.asarray(config.mu_init, dtype), jnp.asarray(0), jnp.asarray(False),
+                   jnp.asarray(False), jnp.asarray(0.0, dtype))
+
+    def violations(X, U):
+        if problem.constraints is None:
+            return jnp.zeros((N, 0), dtype)
+        return jax.vmap(lambda x, u, k: problem.constraints(x, u, k, data))(
+            X[:-1], U, jnp.arange(N))
+
+    def outer(carry, _):
+        state, lam, penalty, total = carry
+        state = _inner(problem, config, x0_safe, state, data, lam, penalty, lower, upper)
+        g = violations(state.X, state.U)
+        lam = jnp.maximum(0.0, lam + penalty * g)
+        penalty = penalty * config.al_penalty_factor
+        total = total + state.iteration
+        state = state._replace(iteration=jnp.asarray(0))
+        return (state, lam, penalty, total), None
+
+    carry = (state, lam, jnp.asarray(config.al_penalty, dtype), jnp.asarray(0))
+    (state, lam, _, iterations), _ = jax.lax.scan(outer, carry, None,
+                                                  length=config.al_iterations)
+    g = violations(state.X, state.U)
+    max_violation = jnp.max(jnp.maximum(g, 0.0), initial=0.0)
+    gaps = _gaps(problem, x0_safe, state.X, state.U, data)
+    defect = jnp.max(jnp.linalg.norm(gaps, axis=1))
+    cost = total_cost(problem, state.X, state.U, data)
+    finite_out = (jnp.all(jnp.isfinite(state.X)) & jnp.all(jnp.isfinite(state.U))
+                  & jnp.isfinite(cost))
+    ok = finite_in & finite_out
+    status = jnp.where(~ok, ILQRStatus.NONFINITE,
+                       jnp.where(state.failed, ILQRStatus.LINE_SEARCH_FAILED,
+                                 jnp.where(state.done, ILQRStatus.CONVERGED,
+                                           ILQRStatus.MAX_ITERATIONS)))
+    nan = jnp.asarray(jnp.nan, dtype)
+    return ILQRSolution(
+        X=jnp.where(ok, state.X, nan), U=jnp.where(ok, state.U, nan),
+        K=jnp.where(ok, state.K, nan), k=jnp.where(ok, state.k, nan),
+        cost=jnp.where(ok, cost, nan), status=status.astype(jnp.int32),
+        iterations=iterations.astype(jnp.int32), max_violation=max_violation,
+        defect=defect, expected_improvement=state.expected, multipliers=lam,
+        mu=state.mu)
+
+
+__all__ = ["Problem", "ILQRConfig", "ILQRSolution", "ILQRStatus", "solve", "solve_box",
+           "linearize", "rollout", "total_cost", "box_qp", "Any"]
