@@ -33,7 +33,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -182,13 +182,13 @@ def _cost_terms(problem: Problem, X, U, data, lam, penalty):
     ks = jnp.arange(problem.horizon)
 
     def running(x, u, k, lam_k):
-        def l(dx, du):
+        def cost(dx, du):
             return _augmented_running(problem, problem.retract(x, dx), u + du, k, data,
                                       lam_k, penalty)
 
         z = (jnp.zeros(problem.tangent_size, x.dtype), jnp.zeros_like(u))
-        (lx, lu) = jax.grad(l, argnums=(0, 1))(*z)
-        H = jax.hessian(l, argnums=(0, 1))(*z)
+        (lx, lu) = jax.grad(cost, argnums=(0, 1))(*z)
+        H = jax.hessian(cost, argnums=(0, 1))(*z)
         return lx, lu, H[0][0], H[1][1], H[1][0]
 
     lx, lu, lxx, luu, lux = jax.vmap(running)(X[:-1], U, ks, lam)
@@ -327,16 +327,17 @@ def _gaps(problem: Problem, x0, X, U, data):
 
 
 def _expected(bw: _Backward, gaps, X, X_try, problem: Problem, alpha):
-    """FDDP expected cost decrease of a step alpha (Mastalli et al. 2020, Crocoddyl)."""
-    d1 = jnp.sum(jnp.einsum("ki,ki->k", bw.Qu, bw.k))
-    d2 = jnp.sum(jnp.einsum("ki,kij,kj->k", bw.k, bw.Quu, bw.k))
-    dg = -jnp.sum(jnp.einsum("ki,ki->k", bw.Vx, gaps))
-    dq = jnp.sum(jnp.einsum("ki,kij,kj->k", gaps, bw.Vxx, gaps))
+    """Expected cost decrease (> 0 is good) of an FDDP step alpha (Mastalli et al. 2020,
+    as Crocoddyl's SolverFDDP), with k = -Quu^-1 Qu and gaps f(x_k, u_k) (-) x_k+1."""
+    qu_k = jnp.sum(jnp.einsum("ki,ki->k", bw.Qu, bw.k))
+    k_quu_k = jnp.sum(jnp.einsum("ki,kij,kj->k", bw.k, bw.Quu, bw.k))
+    vx_gap = jnp.sum(jnp.einsum("ki,ki->k", bw.Vx, gaps))
+    gap_vxx_gap = jnp.sum(jnp.einsum("ki,kij,kj->k", gaps, bw.Vxx, gaps))
     dX = jax.vmap(problem.difference)(X_try, X)
-    dv = jnp.sum(jnp.einsum("ki,kij,kj->k", gaps, bw.Vxx, dX))
-    first = -(d1 + dg) + dv  # change in cost per unit alpha (negative = decrease)
-    second = d2 - dq - 2.0 * dv
-    return -(alpha * first + 0.5 * alpha**2 * second)  # expected decrease, > 0 is good
+    gap_vxx_dx = jnp.sum(jnp.einsum("ki,kij,kj->k", gaps, bw.Vxx, dX))
+    first = -qu_k - vx_gap - gap_vxx_dx
+    second = -k_quu_k + gap_vxx_gap + 2.0 * gap_vxx_dx
+    return alpha * first + 0.5 * alpha**2 * second
 
 
 class _State(NamedTuple):
@@ -415,12 +416,11 @@ def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, p
 
 def solve(problem: Problem, x0, U_init, data=None, config: ILQRConfig = ILQRConfig(),
           X_init=None, multipliers=None) -> ILQRSolution:
-    """Optimise from x0 (nx,) with initial controls U_init [N, nu] (and optionally an
-    initial state trajectory X_init [N+1, nx] with defects, FDDP warm start).
+    """Optimise from x0 (nx,) with initial controls U_init [N, nu], unbounded controls.
 
-    Bounds come from `data` only through the problem's functions; control bounds are
-    given by `bounds(lower, upper)` in `config`-free form: pass them in `data`? No: use
-    `solve_box` for bounded controls. This entry point is unbounded.
+    X_init [N+1, nx]: optional initial state trajectory, which may have defects (FDDP
+    warm start); without it U_init is rolled out. multipliers [N, nc]: warm start of
+    the augmented-Lagrangian multipliers. Use `solve_box` for bounded controls.
     """
     inf = jnp.full((problem.nu,), jnp.inf, jnp.result_type(U_init))
     return solve_box(problem, x0, U_init, -inf, inf, data, config, X_init, multipliers)
@@ -497,4 +497,4 @@ def solve_box(problem: Problem, x0, U_init, lower, upper, data=None,
 
 
 __all__ = ["Problem", "ILQRConfig", "ILQRSolution", "ILQRStatus", "solve", "solve_box",
-           "linearize", "rollout", "total_cost", "box_qp", "Any"]
+           "linearize", "rollout", "total_cost", "box_qp"]
