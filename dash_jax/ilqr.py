@@ -271,7 +271,7 @@ class _Backward(NamedTuple):
     ok: jnp.ndarray
 
 
-def _backward(A, B, terms, gaps, U, lower, upper, mu, k_prev, box_iterations):
+def _backward(A, B, terms, gaps, U, lower, upper, mu, k_prev, box_iterations, boxed):
     lx, lu, lxx, luu, lux, lNx, lNxx = terms
     nu = U.shape[1]
 
@@ -285,9 +285,15 @@ def _backward(A, B, terms, gaps, U, lower, upper, mu, k_prev, box_iterations):
         Quu = quu + b.T @ Vxx @ b
         Qux = qux + b.T @ Vxx @ a
         Quu_reg = 0.5 * (Quu + Quu.T) + mu * jnp.eye(nu, dtype=Quu.dtype)
-        pd = jnp.all(jnp.isfinite(jnp.linalg.cholesky(Quu_reg)))
-        kk, free, inv = box_qp(Quu_reg, Qu, lower - u, upper - u, k_warm, box_iterations)
-        KK = -inv @ Qux
+        chol = jnp.linalg.cholesky(Quu_reg)
+        pd = jnp.all(jnp.isfinite(chol))
+        if boxed:
+            kk, _, inv = box_qp(Quu_reg, Qu, lower - u, upper - u, k_warm, box_iterations)
+            KK = -inv @ Qux
+        else:  # unbounded: one Cholesky solve for k and K together
+            sol = jax.scipy.linalg.cho_solve((chol, True), jnp.concatenate(
+                [Qu[:, None], Qux], axis=1))
+            kk, KK = -sol[:, 0], -sol[:, 1:]
         Vx_new = Qx + KK.T @ Quu @ kk + KK.T @ Qu + Qux.T @ kk
         Vxx_new = Qxx + KK.T @ Quu @ KK + KK.T @ Qux + Qux.T @ KK
         Vxx_new = 0.5 * (Vxx_new + Vxx_new.T)
@@ -354,7 +360,7 @@ class _State(NamedTuple):
 
 
 def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, penalty,
-           lower, upper):
+           lower, upper, boxed):
     lin = linearize(problem)
     alphas = jnp.asarray(config.line_search, x0.dtype)
 
@@ -372,7 +378,7 @@ def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, p
         def try_mu(carry):
             mu, _ = carry
             bw = _backward(A, B, terms, gaps, s.U, lower, upper, mu, s.k,
-                           config.box_iterations)
+                           config.box_iterations, boxed)
             return jnp.where(bw.ok, mu, mu * config.mu_factor), bw
 
         def need_more(carry):
@@ -380,7 +386,7 @@ def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, p
             return (~bw.ok) & (mu < config.mu_max)
 
         bw0 = _backward(A, B, terms, gaps, s.U, lower, upper, s.mu, s.k,
-                        config.box_iterations)
+                        config.box_iterations, boxed)
         mu, bw = jax.lax.while_loop(need_more, try_mu,
                                     (jnp.where(bw0.ok, s.mu, s.mu * config.mu_factor), bw0))
 
@@ -423,13 +429,19 @@ def solve(problem: Problem, x0, U_init, data=None, config: ILQRConfig = ILQRConf
     the augmented-Lagrangian multipliers. Use `solve_box` for bounded controls.
     """
     inf = jnp.full((problem.nu,), jnp.inf, jnp.result_type(U_init))
-    return solve_box(problem, x0, U_init, -inf, inf, data, config, X_init, multipliers)
+    return _solve(problem, x0, U_init, -inf, inf, data, config, X_init, multipliers,
+                  boxed=False)
 
 
 def solve_box(problem: Problem, x0, U_init, lower, upper, data=None,
               config: ILQRConfig = ILQRConfig(), X_init=None,
               multipliers=None) -> ILQRSolution:
     """`solve` with control bounds lower <= u_k <= upper ((nu,) arrays, may be traced)."""
+    return _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
+                  boxed=True)
+
+
+def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers, boxed):
     N = problem.horizon
     if U_init.shape != (N, problem.nu):
         raise ValueError(f"U_init must have shape {(N, problem.nu)}, got {U_init.shape}")
@@ -463,7 +475,8 @@ def solve_box(problem: Problem, x0, U_init, lower, upper, data=None,
 
     def outer(carry, _):
         state, lam, penalty, total = carry
-        state = _inner(problem, config, x0_safe, state, data, lam, penalty, lower, upper)
+        state = _inner(problem, config, x0_safe, state, data, lam, penalty, lower, upper,
+                       boxed)
         g = violations(state.X, state.U)
         lam = jnp.maximum(0.0, lam + penalty * g)
         penalty = penalty * config.al_penalty_factor
