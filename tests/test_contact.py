@@ -165,6 +165,8 @@ def test_jacobians_finite_on_10000_random_states(params):
 # physics
 # --------------------------------------------------------------------------------------
 def test_dropped_robot_settles(params):
+    # damping ratio ~0.1 instead of the tubing's 0.02 so the stance oscillation dies out
+    # within the 5 s; what is tested is the contact (penetration, drift, equilibrium)
     p = dataclasses.replace(params, spring_damping=15.0)
     x0 = dynamics.make_state((0, 0, dynamics.standing_height(p) + 0.05))
     dt, n = 1e-3, 5000
