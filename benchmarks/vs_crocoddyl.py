@@ -109,8 +109,23 @@ def terminal(x, data):
     return 0.5 * r @ (jnp.asarray(W_TERMINAL) * r)
 
 
-PROBLEM = ilqr.Problem(free_flyer, running, terminal, horizon=N, nx=13, nu=6, ndx=12,
-                       difference=se3_difference, retract=se3_retract)
+def running_residual(x, u, k, data):
+    """The same running cost as least-squares residuals (dash_jax's fast path)."""
+    r = se3_difference(x, data) * jnp.sqrt(DT * jnp.asarray(W_STATE))
+    du = (u - jnp.asarray(U_HOVER)) * jnp.sqrt(DT * jnp.asarray(W_CONTROL))
+    return jnp.concatenate([r, du])
+
+
+def terminal_residual(x, data):
+    return se3_difference(x, data) * jnp.sqrt(jnp.asarray(W_TERMINAL))
+
+
+PROBLEM_GENERIC = ilqr.Problem(free_flyer, running, terminal, horizon=N, nx=13, nu=6,
+                               ndx=12, difference=se3_difference, retract=se3_retract)
+PROBLEM = ilqr.Problem(free_flyer, None, None, horizon=N, nx=13, nu=6, ndx=12,
+                       difference=se3_difference, retract=se3_retract,
+                       running_residual=running_residual,
+                       terminal_residual=terminal_residual)
 
 
 def initial_state(seed=0):
@@ -175,6 +190,13 @@ def run():
         fixed[iters] = timeit(f, jnp.asarray(x0), jnp.asarray(U0), repeats=30)
     per_iter = (fixed[10]["median_s"] - fixed[1]["median_s"]) / 9
     out["dash_jax_per_iteration_s"] = per_iter
+    generic = {}
+    for iters in (1, 10):
+        c = ilqr.ILQRConfig(max_iterations=iters, tolerance=0.0, mu_init=1e-9)
+        f = jax.jit(lambda x0, U, c=c: ilqr.solve(PROBLEM_GENERIC, x0, U, X_REF, c).U)
+        generic[iters] = timeit(f, jnp.asarray(x0), jnp.asarray(U0), repeats=30)
+    out["dash_jax_per_iteration_generic_hessian_s"] = (
+        generic[10]["median_s"] - generic[1]["median_s"]) / 9
     out["dash_jax_solve_fixed_iterations"] = {str(k): v for k, v in fixed.items()}
     # warm start: the converged plan shifted by one knot, 5 iterations
     U_warm = jnp.concatenate([sol.U[1:], sol.U[-1:]])

@@ -59,15 +59,18 @@ class Problem:
     """Description of an optimal control problem (static: the functions are hashed).
 
     dynamics(x, u, k, data) -> x+; running_cost(x, u, k, data) -> scalar;
-    terminal_cost(x, data) -> scalar; constraints(x, u, k, data) -> (nc,) with g <= 0
+    terminal_cost(x, data) -> scalar. Least-squares costs may instead be given as
+    residuals, running_residual(x, u, k, data) -> r and terminal_residual(x, data) -> r,
+    for cost 1/2 |r|^2: the fast path (one residual Jacobian per knot, Gauss-Newton
+    Hessian J^T J, exact for quadratic costs). constraints(x, u, k, data) -> (nc,), g <= 0
     wanted, evaluated at k = 0..N-1 (None for none). `data` is any pytree (references,
     parameters, obstacles): it is traced, so it can be vmapped without recompiling.
     horizon N; nx, nu sizes; ndx tangent size (default nx).
     """
 
     dynamics: Callable
-    running_cost: Callable
-    terminal_cost: Callable
+    running_cost: Callable | None
+    terminal_cost: Callable | None
     horizon: int
     nx: int
     nu: int
@@ -75,6 +78,28 @@ class Problem:
     constraints: Callable | None = None
     difference: Callable = _euclidean_difference
     retract: Callable = _euclidean_retract
+    running_residual: Callable | None = None
+    terminal_residual: Callable | None = None
+
+    def __post_init__(self):
+        for name in ("running", "terminal"):
+            if (getattr(self, f"{name}_cost") is None) == (
+                    getattr(self, f"{name}_residual") is None):
+                raise ValueError(f"Problem: give exactly one of {name}_cost and "
+                                 f"{name}_residual")
+
+    def running(self, x, u, k, data):
+        """Running cost l(x, u, k): the given function or 1/2 |r|^2 of the residual."""
+        if self.running_residual is not None:
+            r = self.running_residual(x, u, k, data)
+            return 0.5 * r @ r
+        return self.running_cost(x, u, k, data)
+
+    def terminal(self, x, data):
+        if self.terminal_residual is not None:
+            r = self.terminal_residual(x, data)
+            return 0.5 * r @ r
+        return self.terminal_cost(x, data)
 
     @property
     def tangent_size(self) -> int:
@@ -168,47 +193,66 @@ def _num_constraints(problem: Problem, x, u, data) -> int:
     return jax.eval_shape(lambda: problem.constraints(x, u, 0, data)).shape[0]
 
 
-def _augmented_running(problem: Problem, x, u, k, data, lam, penalty):
-    cost = problem.running_cost(x, u, k, data)
+def _penalty(problem: Problem, x, u, k, data, lam, penalty):
+    """Augmented-Lagrangian term of g(x, u, k) <= 0 (0 without constraints)."""
     if problem.constraints is None:
-        return cost
+        return jnp.zeros((), x.dtype)
     g = problem.constraints(x, u, k, data)
     shifted = jnp.maximum(0.0, lam + penalty * g)
-    return cost + (jnp.sum(shifted**2) - jnp.sum(lam**2)) / (2.0 * penalty)
+    return (jnp.sum(shifted**2) - jnp.sum(lam**2)) / (2.0 * penalty)
+
+
+def _augmented_running(problem: Problem, x, u, k, data, lam, penalty):
+    return problem.running(x, u, k, data) + _penalty(problem, x, u, k, data, lam, penalty)
 
 
 def _cost_terms(problem: Problem, X, U, data, lam, penalty):
     """Derivatives of the augmented cost at every knot in the tangent space."""
     ks = jnp.arange(problem.horizon)
 
-    def running(x, u, k, lam_k):
-        def cost(dx, du):
-            return _augmented_running(problem, problem.retract(x, dx), u + du, k, data,
-                                      lam_k, penalty)
+    def second_order(f, z):
+        grads = jax.grad(f, argnums=(0, 1))(*z)
+        H = jax.hessian(f, argnums=(0, 1))(*z)
+        return grads[0], grads[1], H[0][0], H[1][1], H[1][0]
 
+    def running(x, u, k, lam_k):
         z = (jnp.zeros(problem.tangent_size, x.dtype), jnp.zeros_like(u))
-        (lx, lu) = jax.grad(cost, argnums=(0, 1))(*z)
-        H = jax.hessian(cost, argnums=(0, 1))(*z)
-        return lx, lu, H[0][0], H[1][1], H[1][0]
+        if problem.running_residual is None:
+            return second_order(lambda dx, du: _augmented_running(
+                problem, problem.retract(x, dx), u + du, k, data, lam_k, penalty), z)
+        # fast path: residual Jacobian and Gauss-Newton Hessian, plus the penalty's terms
+        r = problem.running_residual(x, u, k, data)
+        Jx, Ju = jax.jacfwd(lambda dx, du: problem.running_residual(
+            problem.retract(x, dx), u + du, k, data), argnums=(0, 1))(*z)
+        terms = (Jx.T @ r, Ju.T @ r, Jx.T @ Jx, Ju.T @ Ju, Ju.T @ Jx)
+        if problem.constraints is None:
+            return terms
+        extra = second_order(lambda dx, du: _penalty(
+            problem, problem.retract(x, dx), u + du, k, data, lam_k, penalty), z)
+        return tuple(a + b for a, b in zip(terms, extra, strict=True))
 
     lx, lu, lxx, luu, lux = jax.vmap(running)(X[:-1], U, ks, lam)
-
-    def terminal(dx):
-        return problem.terminal_cost(problem.retract(X[-1], dx), data)
-
     dx0 = jnp.zeros(problem.tangent_size, X.dtype)
-    return lx, lu, lxx, luu, lux, jax.grad(terminal)(dx0), jax.hessian(terminal)(dx0)
+    if problem.terminal_residual is None:
+        def terminal(dx):
+            return problem.terminal_cost(problem.retract(X[-1], dx), data)
+
+        return lx, lu, lxx, luu, lux, jax.grad(terminal)(dx0), jax.hessian(terminal)(dx0)
+    rN = problem.terminal_residual(X[-1], data)
+    JN = jax.jacfwd(lambda dx: problem.terminal_residual(problem.retract(X[-1], dx),
+                                                         data))(dx0)
+    return lx, lu, lxx, luu, lux, JN.T @ rN, JN.T @ JN
 
 
 def total_cost(problem: Problem, X, U, data, lam=None, penalty=1.0):
     """Objective (with the augmented-Lagrangian terms where lam is given)."""
     ks = jnp.arange(problem.horizon)
     if lam is None:
-        run = jax.vmap(lambda x, u, k: problem.running_cost(x, u, k, data))(X[:-1], U, ks)
+        run = jax.vmap(lambda x, u, k: problem.running(x, u, k, data))(X[:-1], U, ks)
     else:
         run = jax.vmap(lambda x, u, k, l: _augmented_running(problem, x, u, k, data, l,
                                                              penalty))(X[:-1], U, ks, lam)
-    return jnp.sum(run) + problem.terminal_cost(X[-1], data)
+    return jnp.sum(run) + problem.terminal(X[-1], data)
 
 
 def rollout(problem: Problem, x0, U, data):

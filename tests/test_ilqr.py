@@ -25,6 +25,16 @@ def lq_problem():
         horizon=N, nx=4, nu=2)
 
 
+def lq_residual_problem():
+    """The same LQ problem as least-squares residuals (the fast path)."""
+    sq, sr, sn = (jnp.asarray(np.sqrt(np.diag(W))) for W in (Q, R, QN))
+    return ilqr.Problem(
+        dynamics=lambda x, u, k, d: jnp.asarray(A) @ x + jnp.asarray(B) @ u,
+        running_cost=None, terminal_cost=None, horizon=N, nx=4, nu=2,
+        running_residual=lambda x, u, k, d: jnp.concatenate([sq * x, sr * u]),
+        terminal_residual=lambda x, d: sn * x)
+
+
 def riccati(x0):
     P = QN
     gains = []
@@ -44,8 +54,9 @@ def riccati(x0):
 X0 = np.array([1.0, -0.5, 0.3, 0.2])
 
 
-def test_one_iteration_reaches_lqr():
-    problem = lq_problem()
+@pytest.mark.parametrize("make", [lq_problem, lq_residual_problem])
+def test_one_iteration_reaches_lqr(make):
+    problem = make()
     cfg = ilqr.ILQRConfig(max_iterations=1, tolerance=0.0, mu_init=0.0, mu_min=0.0)
     sol = jax.jit(lambda x0, U: ilqr.solve(problem, x0, U, None, cfg))(jnp.asarray(X0),
                                                                       jnp.zeros((N, 2)))
@@ -186,5 +197,7 @@ def test_nonfinite_input_is_reported():
     assert np.all(np.isnan(sol.U)) and np.isnan(float(sol.cost))
     with pytest.raises(ValueError, match="U_init"):
         ilqr.solve(problem, jnp.asarray(X0), jnp.zeros((N - 1, 2)))
+    with pytest.raises(ValueError, match="exactly one of running"):
+        ilqr.Problem(lambda x, u, k, d: x, None, lambda x, d: 0.0, horizon=2, nx=1, nu=1)
     with pytest.raises(ValueError, match="line_search"):
         ilqr.ILQRConfig(line_search=(2.0,))
