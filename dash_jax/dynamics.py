@@ -92,9 +92,10 @@ def bias_forces(params: DashParams, q, v, *, include_damping: bool = True):
     h = h + params.leg_mass * Jl.T @ (R @ cl + g)
     inertia = params.body_inertia + params.leg_inertia
     h = h.at[3:6].add(jnp.cross(w, inertia @ w))
-    leg = params.spring_stiffness * (q[Q_LEG] - params.spring_rest)
     if include_damping:
-        leg = leg + params.spring_damping * sd
+        leg = spring_force(params, q, v)
+    else:
+        leg = params.spring_stiffness * (q[Q_LEG] - params.spring_rest)
     return h.at[V_LEG].add(leg)
 
 
