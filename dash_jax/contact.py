@@ -90,10 +90,6 @@ class ContactConfig:
             raise ValueError(f"ContactConfig.rho must be >= 0, got {self.rho!r}")
         self.lcp_config()  # validates the solver name
 
-    @property
-    def size(self) -> int:
-        return self.friction_directions + 4
-
     def lcp_config(self) -> lcp.LCPConfig:
         nd = self.friction_directions
         blocks = ((0, nd + 2), (nd + 2, nd + 3), (nd + 3, nd + 4))

@@ -32,6 +32,8 @@ jax.tree_util.register_dataclass(
 
 def flat(height: float = 0.0, max_boxes: int = 1) -> Terrain:
     """Flat ground at `height`, with `max_boxes` inactive box slots (to keep shapes)."""
+    if max_boxes < 1:
+        raise ValueError(f"max_boxes must be >= 1 (a static slot), got {max_boxes!r}")
     return Terrain(np.asarray(height, float), np.zeros((max_boxes, 3)),
                    np.full((max_boxes, 3), 0.5), np.zeros(max_boxes))
 
@@ -72,10 +74,3 @@ def signed_distance(terrain: Terrain, p):
     normal = jnp.where(use_box, n_box, n_ground)
     return phi, normal
 
-
-def height_at(terrain: Terrain, xy):
-    """Terrain top height [m] under the horizontal point xy (2,) (ground or box top)."""
-    inside = jnp.all(jnp.abs(xy - terrain.box_center[:, :2]) <= terrain.box_half_size[:, :2],
-                     axis=1) & (terrain.box_active > 0)
-    tops = jnp.where(inside, terrain.box_center[:, 2] + terrain.box_half_size[:, 2], -jnp.inf)
-    return jnp.maximum(terrain.ground_height, jnp.max(tops))
