@@ -28,8 +28,8 @@ Choices the paper leaves open, made here:
 - References are piecewise-linear position paths (`Reference`): position hold is one
   waypoint, a velocity command two; the reference velocity is the path's slope and the
   orientation is upright with the reference yaw. The reference is moved to within
-  `MPCConfig.max_reference_distance` of the robot (a reference governor), and the
-  controller says so.
+  `MPCConfig.max_reference_distance` of the robot, and the energy target to within the
+  energy of lifting the robot that far (a reference governor); the controller says so.
 - Safety: a non-finite, non-unit-quaternion or stale state, a non-finite reference or a
   failed solve never produce a NaN: the controller returns the previous plan shifted by
   one knot (while one is left) or an upright gentle-descent command, and reports the
@@ -95,18 +95,22 @@ class Weights:
     def default() -> Weights:
         """The one set used by every scenario (hop, hover, fly, traverse).
 
-        Horizontal position and velocity are tracked; height only weakly, and vertical
-        velocity not at all, so the energy term decides between flight and hopping.
-        Injected thrust is penalised so passive hopping wins where contact is usable.
+        Position, attitude and horizontal velocity are tracked; vertical velocity is
+        not, so hopping (which needs it) costs only what its height error and energy
+        error cost. Injected thrust is penalised (R on T_p - T_min), so passive hopping
+        wins over hovering where contact is usable, while the energy target holds
+        height in flight. Chosen by closed-loop sweeps (hop, hover, fly): a larger
+        terminal factor or a smaller thrust weight makes `hop` hover at its apex; a
+        smaller terminal factor leaves a slow, lightly damped position mode in `fly`.
         """
-        state = np.array([20.0, 20.0, 60.0,  # position
+        state = np.array([60.0, 60.0, 60.0,  # position
                           20.0, 20.0, 2.0,  # roll, pitch, yaw
                           0.0,  # leg
-                          3.0, 3.0, 0.0,  # velocity
+                          8.0, 8.0, 0.0,  # velocity
                           1.0, 1.0, 0.2,  # angular velocity
                           0.0])
         return Weights(state, np.asarray(3.0), np.array([0.02, 1.0, 1.0, 1.0, 1.0]),
-                       np.asarray(4.0))
+                       np.asarray(10.0))
 
 
 @_register
@@ -489,8 +493,15 @@ class Controller:
         offset = data.X_ref[:, :3] - x_safe[None, :3]
         dist = jnp.linalg.norm(offset, axis=1, keepdims=True)
         scale = jnp.minimum(1.0, cfg.max_reference_distance / jnp.maximum(dist, 1e-9))
-        limited = jnp.any(scale < 1.0)
         X_ref = data.X_ref.at[:, :3].set(x_safe[None, :3] + scale * offset)
+        # and the energy target within the energy of lifting the robot that far
+        q_now, v_now = dynamics.split(x_safe)
+        e_now = dynamics.mechanical_energy(params, q_now, v_now)
+        e_span = params.total_mass * params.gravity * cfg.max_reference_distance
+        e_ref = jnp.clip(task.reference.energy, e_now - e_span, e_now + e_span)
+        limited = jnp.any(scale < 1.0) | (e_ref != task.reference.energy)
+        task = dataclasses.replace(task, reference=dataclasses.replace(
+            task.reference, energy=jnp.where(ref_ok, e_ref, 0.0)))
         data = _Data(task, jnp.where(ref_ok, X_ref, jnp.zeros_like(X_ref)))
 
         lower, upper = control_bounds(params, dtype)

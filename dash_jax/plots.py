@@ -33,6 +33,97 @@ def trajectory_figure(t, x, title, path, extra=None):
         ax[3].legend(loc="best")
     ax[-1].set_xlabel("time [s]")
     fig.suptitle(title)
+    return _save(fig, path)
+
+
+def _contact_bands(ax, t, stance):
+    """Shade the stance intervals of a boolean stance [T] trace."""
+    stance = np.asarray(stance, bool)
+    edges = np.flatnonzero(np.diff(np.r_[0, stance.astype(int), 0]))
+    for start, stop in zip(edges[::2], edges[1::2], strict=True):
+        ax.axvspan(t[start], t[min(stop, len(t) - 1)], color="tab:green", alpha=0.15,
+                   lw=0)
+
+
+def scenario_figures(result, name, out_dir):
+    """The four figures of a closed-loop run (a `sim.SimResult`), saved as PNG in
+    out_dir: trajectory, thrust and effort, energy, contact/mode timeline. Returns the
+    paths."""
+    import os
+
+    t, X = result.t, result.X
+    stance = result.mode > 0
+    paths = []
+
+    fig, ax = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    for i, axis in enumerate("xyz"):
+        ax[0].plot(t, X[:, i], label=axis)
+        ax[0].plot(t, result.reference[:, i], "--", lw=0.8, color=f"C{i}")
+    ax[0].set_ylabel("position [m] (dashed: ref.)")
+    ax[0].legend(loc="best")
+    for i, axis in enumerate(("vx", "vy", "vz")):
+        ax[1].plot(t, X[:, 8 + i], label=axis)
+    ax[1].set_ylabel("velocity [m/s]")
+    ax[1].legend(loc="best")
+    q = X[:, 3:7]
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1, 1)))
+    ax[2].plot(t, tilt, label="tilt [deg]")
+    ax[2].plot(t, X[:, 7] * 100, label="leg compression [cm]")
+    ax[2].legend(loc="best")
+    ax[-1].set_xlabel("time [s]")
+    for a in ax:
+        _contact_bands(a, t, stance)
+    fig.suptitle(f"{name}: trajectory (green: stance)")
+    paths.append(_save(fig, os.path.join(out_dir, f"{name}_trajectory.png")))
+
+    fig, ax = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    ax[0].plot(t, result.thrust, label="thrust T_p")
+    ax[0].axhline(result.thrust_min, color="k", ls=":", label="T_min")
+    ax[0].set_ylabel("thrust [N]")
+    ax[0].legend(loc="best")
+    effort = np.cumsum(np.abs(result.thrust - result.thrust_min)) * result.plant_dt
+    ax[1].plot(t, effort)
+    ax[1].set_ylabel("injected effort [N s]")
+    ax[1].set_xlabel("time [s]")
+    fig.suptitle(f"{name}: thrust and injected effort  int |T - T_min| dt")
+    paths.append(_save(fig, os.path.join(out_dir, f"{name}_thrust.png")))
+
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    ax.plot(t, result.energy)
+    _contact_bands(ax, t, stance)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("mechanical energy [J]")
+    fig.suptitle(f"{name}: mechanical energy (green: stance)")
+    paths.append(_save(fig, os.path.join(out_dir, f"{name}_energy.png")))
+
+    fig, ax = plt.subplots(2, 1, figsize=(9, 4), sharex=True)
+    ax[0].step(t, result.mode, where="post")
+    ax[0].set_yticks([0, 1, 2], ["flight", "stick", "slide"])
+    ax[0].set_ylabel("contact mode")
+    ticks = np.arange(result.status.size) * result.mpc_dt
+    ax[1].step(ticks, result.status, where="post")
+    ax[1].set_ylabel("controller status")
+    ax[1].set_xlabel("time [s]")
+    fig.suptitle(f"{name}: contact timeline")
+    paths.append(_save(fig, os.path.join(out_dir, f"{name}_contact.png")))
+    return paths
+
+
+def effort_comparison_figure(results, path):
+    """Cumulative injected effort and energy of several runs {label: SimResult}."""
+    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for label, r in results.items():
+        ax[0].plot(r.t, np.cumsum(np.abs(r.thrust - r.thrust_min)) * r.plant_dt, label=label)
+        ax[1].plot(r.t, r.energy, label=label)
+    ax[0].set_ylabel("injected effort [N s]")
+    ax[1].set_ylabel("mechanical energy [J]")
+    ax[1].set_xlabel("time [s]")
+    ax[0].legend(loc="best")
+    fig.suptitle("hopping vs hovering")
+    return _save(fig, path)
+
+
+def _save(fig, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

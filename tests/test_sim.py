@@ -1,0 +1,117 @@
+"""Closed-loop scenarios, shortened: behaviour (hops, tilt, tracking, effort), never time.
+
+One controller and one compiled tick serve every scenario (same shapes), so the suite
+compiles the closed loop once.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+from dash_jax import dynamics, mpc, scenarios, sim
+
+
+@pytest.fixture(scope="module")
+def loop():
+    controller = mpc.Controller(mpc.MPCConfig())
+    config = sim.SimConfig()
+    return controller, config, jax.jit(sim.make_tick(controller, config))
+
+
+@pytest.fixture(scope="module")
+def runs(params, loop):
+    """Shortened scenarios, run once: {name: (scenario, result, summary)}."""
+    controller, config, tick = loop
+    out = {}
+    for name, duration in (("hop", 4.0), ("hover", 4.0), ("fly", 8.0)):
+        sc = scenarios.SCENARIOS[name](params, duration=duration)
+        res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration, config,
+                           tick_fn=tick)
+        out[name] = (sc, res, sim.summarize(res))
+    return out
+
+
+def test_hop_in_place(runs):
+    """10 s must give >= 15 hops; 4 s, >= 6. Upright and on the spot."""
+    _, res, s = runs["hop"]
+    assert s["hops"] >= 6
+    assert s["max_tilt_deg"] < 20.0
+    assert s["horizontal_drift_m"] < 0.2
+    assert 0.1 < s["stance_fraction"] < 0.6
+    assert set(s["controller_status"]) == {"OK"}
+    # lift-off comes from the optimisation: the thrust drops to T_min in flight
+    assert np.mean(res.thrust[res.mode == 0] < res.thrust_min + 0.5) > 0.3
+
+
+def test_hover_holds_position(runs):
+    _, _, s = runs["hover"]
+    assert s["steady_position_error_m"] < 0.02
+    assert s["hops"] == 0 and s["max_tilt_deg"] < 5.0
+
+
+def test_fly_tracks_velocity(runs):
+    _, _, s = runs["fly"]
+    assert s["steady_velocity_rms_mps"] < 0.05
+    assert s["max_tilt_deg"] < 20.0
+
+
+def test_hopping_costs_less_than_a_quarter_of_hovering(runs):
+    """The paper: hopping injects 26.78 % of the hovering effort. Same duration, both
+    from standing."""
+    ratio = runs["hop"][2]["injected_effort_Ns"] / runs["hover"][2]["injected_effort_Ns"]
+    assert ratio <= 0.2678
+
+
+def test_push_noise_and_latency_are_survived(params, loop):
+    """Hover with measurement noise, one plant step of latency and a 0.5 m/s push at
+    1 s: back within 5 cm 4 s later, upright, with a finite command throughout."""
+    controller, _, _ = loop
+    config = sim.SimConfig(latency_steps=1, noise=(0.002, 0.002, 0.01, 0.01))
+    tick = jax.jit(sim.make_tick(controller, config))
+    sc = scenarios.hover(params, duration=5.0)
+    z = scenarios.CRUISE_HEIGHT
+    pl = sim.plant(params, sc.plant.terrain, [(1.0, (0.5, 0.0, 0.0))])
+    res = sim.simulate(controller, sc.task, pl, dynamics.make_state((0.0, 0.0, z)),
+                       5.0, config, tick_fn=tick)
+    s = sim.summarize(res)
+    pushed = res.t > 1.0
+    assert np.max(res.X[pushed, 8]) > 0.4  # the push happened
+    assert np.linalg.norm(res.X[-1, :3] - [0.0, 0.0, z]) < 0.05
+    assert s["max_tilt_deg"] < 20.0
+    assert np.all(np.isfinite(res.thrust))
+
+
+def test_result_files_round_trip(runs, tmp_path):
+    _, res, s = runs["hop"]
+    res.save(str(tmp_path / "hop.npz"), str(tmp_path / "hop.json"))
+    back = sim.SimResult.load(str(tmp_path / "hop.npz"))
+    np.testing.assert_array_equal(back.X, res.X)
+    assert sim.summarize(back)["hops"] == s["hops"]
+    assert (tmp_path / "hop.json").read_text().count("injected_effort_Ns") == 1
+
+
+def test_metrics_on_known_traces():
+    mode = np.r_[np.zeros(20), np.ones(5), np.zeros(20), np.ones(5), np.zeros(3), np.ones(2)]
+    td = sim.contact_phases(mode, 0.005, min_flight=0.05)
+    assert td.tolist() == [20, 45]  # the last contact follows only 15 ms of flight
+    X = np.zeros((1, 15))
+    X[0, 3:7] = [np.cos(0.2), np.sin(0.2), 0.0, 0.0]
+    np.testing.assert_allclose(sim.tilt(X), [0.4])
+
+
+def test_bad_plant_step_rejected():
+    with pytest.raises(ValueError, match="plant_dt"):
+        sim.SimConfig(plant_dt=0.007).substeps(0.03)
+
+
+@pytest.mark.xfail(strict=True, reason="traverse: forward hopping at 0.3 m/s tips over "
+                   "(issue 5 open; see the closing note)")
+def test_traverse_hops_flies_over_and_hops_again(params, loop):
+    controller, config, tick = loop
+    sc = scenarios.traverse(params, duration=8.0, obstacle_x=1.2)
+    res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration, config,
+                       tick_fn=tick)
+    s = sim.summarize(res)
+    s.update(scenarios.phases_around(res, sc))
+    checks = scenarios.check("traverse", s)
+    assert all(ok for _, ok in checks.values()), checks
