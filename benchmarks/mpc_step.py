@@ -95,7 +95,7 @@ def compile_time(cache_dir):
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def throughput(params, sc, res, sizes, dtype):
+def throughput(params, sc, res, sizes, dtype, out):
     controller = mpc.Controller(mpc.MPCConfig())
     task = _cast(sc.task, dtype)
     gpu = jax.devices()[0].platform == "gpu"
@@ -104,7 +104,6 @@ def throughput(params, sc, res, sizes, dtype):
     x0 = jnp.asarray(sc.x0, dtype)
     cs0 = controller.init(task, x0)
     step = jax.jit(jax.vmap(controller.step, in_axes=(None, 0, None, 0)))
-    out = {}
     for size in sizes:
         chunk = size if gpu else min(size, CHUNK)
         X = jnp.asarray(pool[np.arange(size) % len(pool)])
@@ -120,9 +119,19 @@ def throughput(params, sc, res, sizes, dtype):
     return out
 
 
-def run(duration: float, sizes):
+def run(duration: float, sizes, skip_compile: bool):
     params = DashParams.default()
-    results = {"mpc": {"horizon": 20, "dt": 0.03, "iterations": 4, "solver": "lemke"}}
+    results = {"mpc": {"horizon": 20, "dt": 0.03, "iterations": 4, "solver": "lemke"},
+               "closed_loop_duration_s": duration}
+    try:
+        _run(params, results, duration, sizes, skip_compile)
+    finally:  # a partial run (time limit: send SIGINT) still writes what it measured
+        results["note"] = ("tick latency replays the closed-loop states; the goal is a "
+                           "median of 2 ms on the CPU (15 x inside the 30 ms tick)")
+        write("mpc_step", results)
+
+
+def _run(params, results, duration, sizes, skip_compile):
     loops = {}
     for name in ("hop", "traverse"):
         sc, res, info = closed_loop(params, name, duration)
@@ -132,18 +141,17 @@ def run(duration: float, sizes):
             key = f"tick_{name}_{jnp.dtype(dtype).name}"
             results[key] = tick_latency(params, sc, res, dtype)
             print(key, results[key], flush=True)
-    with tempfile.TemporaryDirectory() as cache:
-        cold = compile_time(cache)
-        warm = compile_time(cache)
-    results["compile_s"] = {"cold": cold, "persistent_cache": warm}
-    print("compile", results["compile_s"], flush=True)
+    if not skip_compile:
+        with tempfile.TemporaryDirectory() as cache:
+            cold = compile_time(cache)
+            warm = compile_time(cache)
+        results["compile_s"] = {"cold": cold, "persistent_cache": warm}
+        print("compile", results["compile_s"], flush=True)
     sc, res = loops["hop"]
     for dtype in (jnp.float64, jnp.float32):
-        results[f"throughput_{jnp.dtype(dtype).name}"] = throughput(params, sc, res, sizes,
-                                                                    dtype)
-    results["note"] = ("tick latency replays the closed-loop states; the goal is a median "
-                       "of 2 ms on the CPU (15 x inside the 30 ms tick)")
-    write("mpc_step", results)
+        key = f"throughput_{jnp.dtype(dtype).name}"
+        results[key] = {}
+        throughput(params, sc, res, sizes, dtype, results[key])
 
 
 if __name__ == "__main__":
@@ -151,5 +159,7 @@ if __name__ == "__main__":
     parser.add_argument("--duration", type=float, default=6.0,
                         help="closed-loop seconds per scenario")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 16, 256, 1024, 4096])
+    parser.add_argument("--skip-compile", action="store_true",
+                        help="skip the cold / cached compile-time measurement")
     args = parser.parse_args()
-    run(args.duration, args.sizes)
+    run(args.duration, args.sizes, args.skip_compile)
