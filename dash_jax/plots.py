@@ -9,6 +9,20 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def _position_velocity(ax_p, ax_v, t, x, reference=None):
+    """Position (with the reference dashed, if given) and velocity panels of x [T, 15]."""
+    for i, axis in enumerate("xyz"):
+        ax_p.plot(t, x[:, i], label=axis)
+        if reference is not None:
+            ax_p.plot(t, reference[:, i], "--", lw=0.8, color=f"C{i}")
+    ax_p.set_ylabel("position [m]" + (" (dashed: ref.)" if reference is not None else ""))
+    ax_p.legend(loc="best")
+    for i, axis in enumerate(("vx", "vy", "vz")):
+        ax_v.plot(t, x[:, 8 + i], label=axis)
+    ax_v.set_ylabel("velocity [m/s]")
+    ax_v.legend(loc="best")
+
+
 def trajectory_figure(t, x, title, path, extra=None):
     """Position, attitude rates and leg of a state trajectory x: [T, 15]; saved to path.
 
@@ -17,14 +31,7 @@ def trajectory_figure(t, x, title, path, extra=None):
     x = np.asarray(x)
     rows = 3 + (1 if extra else 0)
     fig, ax = plt.subplots(rows, 1, figsize=(8, 2.4 * rows), sharex=True)
-    for i, name in enumerate("xyz"):
-        ax[0].plot(t, x[:, i], label=name)
-    ax[0].set_ylabel("position [m]")
-    ax[0].legend(loc="best")
-    for i, name in enumerate(("vx", "vy", "vz")):
-        ax[1].plot(t, x[:, 8 + i], label=name)
-    ax[1].set_ylabel("velocity [m/s]")
-    ax[1].legend(loc="best")
+    _position_velocity(ax[0], ax[1], t, x)
     ax[2].plot(t, x[:, 7] * 100)
     ax[2].set_ylabel("leg compression [cm]")
     if extra:
@@ -56,15 +63,7 @@ def scenario_figures(result, name, out_dir):
     paths = []
 
     fig, ax = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
-    for i, axis in enumerate("xyz"):
-        ax[0].plot(t, X[:, i], label=axis)
-        ax[0].plot(t, result.reference[:, i], "--", lw=0.8, color=f"C{i}")
-    ax[0].set_ylabel("position [m] (dashed: ref.)")
-    ax[0].legend(loc="best")
-    for i, axis in enumerate(("vx", "vy", "vz")):
-        ax[1].plot(t, X[:, 8 + i], label=axis)
-    ax[1].set_ylabel("velocity [m/s]")
-    ax[1].legend(loc="best")
+    _position_velocity(ax[0], ax[1], t, X, result.reference)
     q = X[:, 3:7]
     tilt = np.degrees(np.arccos(np.clip(1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1, 1)))
     ax[2].plot(t, tilt, label="tilt [deg]")
