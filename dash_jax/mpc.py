@@ -402,9 +402,8 @@ def _shift(A):
 
 
 def _state_ok(x):
-    finite = jnp.all(jnp.isfinite(x))
-    norm = jnp.linalg.norm(jnp.where(jnp.isfinite(x[3:7]), x[3:7], 0.0))
-    return finite & (jnp.abs(norm - 1.0) <= quat.UNIT_TOLERANCE)
+    """Finite, with a unit quaternion (`contact.input_ok`'s test of the state)."""
+    return contact.input_ok(x, jnp.zeros(6, x.dtype))
 
 
 def _reference_ok(reference: Reference):

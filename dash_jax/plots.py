@@ -58,15 +58,15 @@ def scenario_figures(result, name, out_dir):
     paths."""
     import os
 
+    from dash_jax import sim
+
     t, X = result.t, result.X
     stance = result.mode > 0
     paths = []
 
     fig, ax = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
     _position_velocity(ax[0], ax[1], t, X, result.reference)
-    q = X[:, 3:7]
-    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1, 1)))
-    ax[2].plot(t, tilt, label="tilt [deg]")
+    ax[2].plot(t, np.degrees(sim.tilt(X)), label="tilt [deg]")
     ax[2].plot(t, X[:, 7] * 100, label="leg compression [cm]")
     ax[2].legend(loc="best")
     ax[-1].set_xlabel("time [s]")

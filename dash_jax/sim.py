@@ -272,8 +272,8 @@ def contact_phases(mode, plant_dt: float, min_flight: float = 0.05):
 def tilt(X):
     """Angle [rad] between the body z axis and the world z axis, per row of X [T, 15]."""
     q = np.asarray(X)[:, 3:7]
-    cos = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2) / np.sum(q**2, axis=1)
-    return np.arccos(np.clip(cos, -1.0, 1.0))
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return np.asarray(jax.vmap(quat.tilt)(jnp.asarray(q)))
 
 
 def injected_effort(result: SimResult) -> float:
