@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from typing import NamedTuple
 
 import jax
@@ -322,8 +323,10 @@ def keep_out(params: DashParams, obstacles: Obstacles, x):
     return jnp.where(obstacles.active[None] > 0, g, -1.0).reshape(-1)
 
 
+@functools.lru_cache(maxsize=16)
 def make_problem(config: MPCConfig) -> ilqr.Problem:
-    """The iLQR `Problem` of the MPC (static in config; everything else in `_Data`)."""
+    """The iLQR `Problem` of the MPC (static in config; everything else in `_Data`).
+    Cached: equal configs share one Problem, so jitted code traced with it is reused."""
 
     def residual(x, k, data: _Data):
         w = data.task.weights
