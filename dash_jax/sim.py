@@ -135,10 +135,9 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
         u = jnp.concatenate([cmd.thrust[None], vanes])
         x_next, info = contact.step(params, x, mpc.wrench(params, u), pdt, pl.terrain,
                                     config.plant_contact)
-        pushed = jnp.any((pl.push_times >= t) & (pl.push_times < t + pdt))
-        dv = jnp.sum(jnp.where(((pl.push_times >= t) & (pl.push_times < t + pdt))[:, None],
-                               pl.push_velocity, 0.0), axis=0)
-        x_next = jnp.where(pushed, x_next.at[8:11].add(dv), x_next)
+        due = (pl.push_times >= t) & (pl.push_times < t + pdt)
+        x_next = x_next.at[8:11].add(jnp.sum(jnp.where(due[:, None], pl.push_velocity, 0.0),
+                                             axis=0))
         return x_next, (x_next, cmd.thrust, vanes, info.mode, info.status)
 
     def tick(pl: Plant, task: mpc.Task, carry: Carry, t):
