@@ -45,26 +45,25 @@ def _flight(args) -> int:
     return 0
 
 
-def _progress(name: str, quiet: bool):
+def _progress(name: str, quiet: bool, plant_dt: float):
     """A one-line progress bar on stderr: tick, simulated time, touchdowns, status."""
-    state = {"stance": False, "hops": 0, "flight": 0, "start": time.perf_counter()}
+    state = {"modes": [], "start": time.perf_counter()}
 
     def report(i, ticks, log):
         import numpy as np
 
-        for m in np.asarray(log.mode):
-            if m > 0 and not state["stance"] and state["flight"] >= 10:
-                state["hops"] += 1
-            state["flight"] = 0 if m > 0 else state["flight"] + 1
-            state["stance"] = bool(m > 0)
+        from dash_jax.sim import contact_phases
+
+        state["modes"].append(np.asarray(log.mode))
         if quiet or (i % 10 and i != ticks - 1):
             return
+        hops = contact_phases(np.concatenate(state["modes"]), plant_dt).size
         done = (i + 1) / ticks
         bar = "#" * int(30 * done) + "-" * (30 - int(30 * done))
         from dash_jax.mpc import ControlStatus
 
         sys.stderr.write(f"\r{name} [{bar}] {100 * done:5.1f}%  tick {i + 1}/{ticks}  "
-                         f"hops {state['hops']:3d}  status "
+                         f"hops {hops:3d}  status "
                          f"{ControlStatus(int(log.status)).name:<17s} "
                          f"{time.perf_counter() - state['start']:6.1f} s")
         if i == ticks - 1:
@@ -107,7 +106,7 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
           f"{config.plant_dt * 1e3:.1f} ms, attitude loop "
           f"{'off (MPC vanes)' if args.direct_vanes else 'on'}")
     result = sim.simulate(controller, scenario.task, plant, x0, scenario.duration, config,
-                          seed=args.seed, progress=_progress(name, args.quiet),
+                          seed=args.seed, progress=_progress(name, args.quiet, config.plant_dt),
                           tick_fn=tick_fn)
     summary = sim.summarize(result)
     if name == "traverse":
@@ -117,8 +116,9 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
     out = os.path.join(args.out, name)
     os.makedirs(out, exist_ok=True)
     result.save(os.path.join(out, f"{name}.npz"), os.path.join(out, f"{name}.json"), summary)
-    figures = [] if args.no_plots else __import__("dash_jax.plots").plots.scenario_figures(
-        result, name, out)
+    from dash_jax import plots
+
+    figures = [] if args.no_plots else plots.scenario_figures(result, name, out)
     return result, summary, figures, tick_fn
 
 
@@ -173,8 +173,9 @@ def _compare(args) -> int:
         results[name], summaries[name] = result, summary
     # same window for both: the whole run (both start standing on the ground)
     ratio = summaries["hop"]["injected_effort_Ns"] / summaries["hover"]["injected_effort_Ns"]
-    path = __import__("dash_jax.plots").plots.effort_comparison_figure(
-        results, os.path.join(args.out, "compare.png"))
+    from dash_jax import plots
+
+    path = plots.effort_comparison_figure(results, os.path.join(args.out, "compare.png"))
     report = {"hop_effort_Ns": summaries["hop"]["injected_effort_Ns"],
               "hover_effort_Ns": summaries["hover"]["injected_effort_Ns"],
               "ratio": ratio, "paper_ratio": PAPER_RATIO, "duration_s": args.duration}
