@@ -214,7 +214,8 @@ def main(argv=None) -> int:
     helps = {"hop": ("in-place hopping with position hold", 10.0),
              "hover": ("take off and hover with position hold", 8.0),
              "fly": ("flight tracking a 0.5 m/s velocity reference", 8.0),
-             "traverse": ("0.3 m/s command past an obstacle: hop, fly over, hop", 14.0)}
+             "traverse": ("0.3 m/s command across a strip it may not land on: hop, fly "
+                          "over, hop", 14.0)}
     for name, (text, duration) in helps.items():
         p = sub.add_parser(name, help=text)
         _add_sim_options(p, duration)

@@ -83,8 +83,8 @@ class Weights:
 
     state (14,): diagonal of Q_x on the tangent error [dp (3) m, d_theta (3) rad body,
     ds m, dv (3) m/s, d_omega (3) rad/s body, ds_dot m/s]; energy: Q_E [1/J^2];
-    control (5,): diagonal of R on u - u_idle [N, rad]; terminal: factor on Q_x and Q_E
-    at knot N.
+    control (5,): diagonal of R on u - u_idle [N, rad]; terminal (15,): factors on the
+    diagonal of Q_x (14 entries) and on Q_E (last entry) at knot N.
     """
 
     state: jnp.ndarray
@@ -100,18 +100,33 @@ class Weights:
         not, so hopping (which needs it) costs only what its height error and energy
         error cost. Injected thrust is penalised (R on T_p - T_min), so passive hopping
         wins over hovering where contact is usable, while the energy target holds
-        height in flight. Chosen by closed-loop sweeps (hop, hover, fly): a larger
-        terminal factor or a smaller thrust weight makes `hop` hover at its apex; a
-        smaller terminal factor leaves a slow, lightly damped position mode in `fly`.
+        height in flight.
+
+        Roll and pitch weigh as much as 2.6 cm of position per degree (400 / rad^2), and
+        at the end of the horizon five times more than the rest (terminal 50 against
+        10). The terminal knot stands in for the cost beyond the 0.6 s horizon: the leg
+        is rigid in the body, so every touchdown turns forward speed into body pitch
+        rate (about v / 0.93 m), which the vanes must undo in the next flight with only
+        0.026 N m of moment per newton of thrust. A plan that ends tilted or turning
+        leaves a foot placement no later plan can recover from; without these weights
+        hopping at 0.3 m/s pitches over within a few hops.
+
+        Chosen by closed-loop sweeps (`benchmarks/gait_sweep.py`; hop, hover, fly,
+        traverse): a larger terminal factor on position or a smaller thrust weight makes
+        `hop` hover at its apex; a smaller one leaves a slow, lightly damped position
+        mode in `fly`; a smaller attitude weight, rate weight or attitude terminal
+        factor lets forward hopping diverge.
         """
         state = np.array([60.0, 60.0, 60.0,  # position
-                          20.0, 20.0, 2.0,  # roll, pitch, yaw
+                          400.0, 400.0, 2.0,  # roll, pitch, yaw
                           0.0,  # leg
                           8.0, 8.0, 0.0,  # velocity
-                          1.0, 1.0, 0.2,  # angular velocity
+                          10.0, 10.0, 0.2,  # angular velocity
                           0.0])
+        terminal = np.full(dynamics.NDX + 1, 10.0)
+        terminal[[3, 4, 10, 11]] = 50.0  # roll, pitch and their rates
         return Weights(state, np.asarray(3.0), np.array([0.02, 1.0, 1.0, 1.0, 1.0]),
-                       np.asarray(10.0))
+                       terminal)
 
 
 @_register
@@ -219,18 +234,22 @@ class MPCConfig:
 
     horizon N and dt [s] (paper: 20 x 0.03 s); iterations: iLQR iterations per tick;
     line_search: step lengths tried; contact: the model's time stepper (its rho is the
-    gradient relaxation of Sec. V-C); al_penalty: keep-out penalty; violation_tolerance
-    [m]: keep-out violation reported as INFEASIBLE; max_reference_distance [m]: the
+    gradient relaxation of Sec. V-C); al_penalty: keep-out penalty; keep_out_margin [m]:
+    the plan keeps this much farther from every obstacle than its radius alpha, because
+    the augmented Lagrangian enforces the constraint only approximately within a tick
+    and the plant runs between the knots; violation_tolerance [m]: violation of the true
+    radius by the plan reported as INFEASIBLE; max_reference_distance [m]: the
     reference governor; max_state_age [s]; fallback_descent [m/s^2]: downward
     acceleration of the fallback command.
     """
 
     horizon: int = 20
     dt: float = 0.03
-    iterations: int = 4
+    iterations: int = 6
     line_search: tuple = (1.0, 0.5, 0.25, 0.1)
     contact: contact.ContactConfig = contact.ContactConfig(rho=1e-2)
     al_penalty: float = 1e3
+    keep_out_margin: float = 0.05
     violation_tolerance: float = 0.02
     max_reference_distance: float = 1.0
     max_state_age: float = 0.1
@@ -243,6 +262,9 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.dt must be positive, got {self.dt}")
         if self.iterations < 1:
             raise ValueError(f"MPCConfig.iterations must be >= 1, got {self.iterations}")
+        if self.keep_out_margin < 0:
+            raise ValueError(f"MPCConfig.keep_out_margin must be >= 0, got "
+                             f"{self.keep_out_margin}")
         if not self.max_reference_distance > 0:
             raise ValueError("MPCConfig.max_reference_distance must be positive, got "
                              f"{self.max_reference_distance}")
@@ -349,7 +371,7 @@ def make_problem(config: MPCConfig) -> ilqr.Problem:
         return model_step(data.task, x, u, config.dt, config.contact)
 
     def constraints(x, u, k, data: _Data):
-        return keep_out(data.task.params, data.task.obstacles, x)
+        return keep_out(data.task.params, data.task.obstacles, x) + config.keep_out_margin
 
     return ilqr.Problem(dynamics=dynamics_fn, running_cost=None, terminal_cost=None,
                         horizon=config.horizon, nx=dynamics.NX, nu=NU, ndx=dynamics.NDX,
@@ -388,7 +410,8 @@ class ControllerState(NamedTuple):
 class ControlInfo(NamedTuple):
     """X [N+1, 15], U [N, 5]: the plan; contact [N+1] bool: predicted foot contact
     (foot within 2 mm of the terrain) at each knot; cost; solver_status (ILQRStatus);
-    iterations; max_violation [m] of the keep-out; status (ControlStatus)."""
+    iterations; max_violation [m]: the plan's deepest entry into a keep-out sphere of
+    the true radius; status (ControlStatus)."""
 
     X: jnp.ndarray
     U: jnp.ndarray
@@ -439,8 +462,10 @@ class Controller:
             raise ValueError(f"Reference: times (W,) and positions (W, 3) expected, got "
                              f"{np.shape(ref.times)} and {np.shape(ref.positions)}")
         if np.shape(task.weights.state) != (dynamics.NDX,) or np.shape(
-                task.weights.control) != (NU,):
-            raise ValueError("Weights: state (14,) and control (5,) expected")
+                task.weights.control) != (NU,) or np.shape(task.weights.terminal) != (
+                dynamics.NDX + 1,):
+            raise ValueError("Weights: state (14,), control (5,) and terminal (15,) "
+                             "expected")
         for name in ("state", "energy", "control", "terminal"):
             if np.any(np.asarray(getattr(task.weights, name)) < 0):
                 raise ValueError(f"Weights.{name} must be non-negative")
@@ -518,9 +543,10 @@ class Controller:
         U = jnp.where(solved, sol.U, fallback_U)
         X = jnp.where(solved, sol.X, _shift(state.X))
         lam = jnp.where(solved, sol.multipliers, _shift(state.multipliers))
+        violation = jnp.maximum(sol.max_violation - cfg.keep_out_margin, 0.0)
         status = jnp.select(
             [~state_ok, ~fresh, ~ref_ok, ~solved,
-             sol.max_violation > cfg.violation_tolerance, limited],
+             violation > cfg.violation_tolerance, limited],
             [ControlStatus.BAD_STATE, ControlStatus.STALE_STATE,
              ControlStatus.BAD_REFERENCE, ControlStatus.SOLVER_FAILED,
              ControlStatus.INFEASIBLE, ControlStatus.REFERENCE_LIMITED],
@@ -532,7 +558,7 @@ class Controller:
             task.terrain, dynamics.foot_position(params, xk[:dynamics.NQ]))[0])(X)
         info = ControlInfo(X, U, phi < 2e-3, jnp.where(solved, sol.cost, jnp.inf),
                            sol.status, sol.iterations,
-                           jnp.where(solved, sol.max_violation, jnp.inf), status)
+                           jnp.where(solved, violation, jnp.inf), status)
         return command, new_state, info
 
     def command(self, params: DashParams, X, U) -> Command:

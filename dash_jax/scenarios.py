@@ -6,9 +6,9 @@ the reference, the obstacles and the terrain differ:
 - hop: position hold near the standing height with the energy target of a 10 cm hop;
 - hover: position hold 1.5 m up (energy target: at rest there), from standing;
 - fly: a 0.5 m/s velocity reference at 1.5 m, from hover;
-- traverse: a 0.3 m/s velocity command at hopping height past a box the robot may not
-  land on: a keep-out sphere around the box top forbids every foothold near it, so the
-  robot has to fly over it. No schedule says when; the plan decides.
+- traverse: a 0.3 m/s velocity command at hopping height across a strip the robot may
+  not land on: keep-out spheres buried under it forbid every foothold on and next to
+  it, so the robot has to fly over it. No schedule says when; the plan decides.
 
 `check(name, summary)` evaluates the acceptance criteria of a scenario (issue 5) and
 returns {criterion: (value, passed)}.
@@ -24,6 +24,7 @@ from dash_jax import dynamics, mpc, sim, terrain
 from dash_jax.params import DashParams
 
 HOP_APEX = 0.10  # [m] energy target of hopping: a 10 cm hop
+OBSTACLE_SLOTS = 8  # keep-out slots of every scenario's task (one shape, one compile)
 CRUISE_HEIGHT = 1.5  # [m] base height of hover and flight
 
 
@@ -42,8 +43,8 @@ class Scenario:
 
 def _task(params, reference, spheres=(), ground=None):
     ground = terrain.flat() if ground is None else ground
-    return mpc.Task(reference, mpc.obstacles(spheres), ground, mpc.Weights.default(),
-                    params)
+    return mpc.Task(reference, mpc.obstacles(spheres, OBSTACLE_SLOTS), ground,
+                    mpc.Weights.default(), params)
 
 
 def hop(params: DashParams, duration: float = 10.0) -> Scenario:
@@ -75,39 +76,68 @@ def fly(params: DashParams, duration: float = 8.0, speed: float = 0.5) -> Scenar
 
 
 def traverse(params: DashParams, duration: float = 14.0, speed: float = 0.3,
-             obstacle_x: float = 2.0, box_height: float = 0.3,
-             keep_out: float = 0.6) -> Scenario:
-    """Hop at `speed` along x past a box (0.4 x 0.6 x box_height m) centred at
-    obstacle_x; the keep-out sphere (radius `keep_out`) sits on the box top's centre."""
+             obstacle_x: float = 2.0, strip_length: float = 0.3, strip_width: float = 2.4,
+             strip_height: float = 0.05) -> Scenario:
+    """Hop at `speed` along x across a strip the robot may not land on (a low platform
+    `strip_length` x `strip_width` x `strip_height` m centred at x = obstacle_x), too
+    wide to hop around: the robot must fly over it.
+
+    The keep-out is a row of spheres (`strip_spheres`) whose centres lie 0.6 m below
+    the ground: each caps the strip with a low dome (top 0.1 m above the ground, 0.36 m
+    footprint radius), so no foothold on or next to the strip is allowed while the
+    body may pass just above its hopping apex. Spheres on the strip itself would have
+    to reach far above it to cover its ends, and a plan facing such a hill hops along
+    its side or around it instead of over it.
+    """
     z0 = float(dynamics.standing_height(params))
     energy = mpc.hop_energy(params, HOP_APEX) + 0.5 * params.total_mass * speed**2
     ref = mpc.velocity_command([0.0, 0.0, z0 + HOP_APEX / 2], [speed, 0.0, 0.0], 60.0,
                                energy)
-    half = (0.2, 0.3, box_height / 2)
-    ground = terrain.with_boxes([((obstacle_x, 0.0, box_height / 2), half)])
-    task = _task(params, ref, [((obstacle_x, 0.0, box_height), keep_out)], ground)
-    return Scenario("traverse", f"{speed} m/s past a {box_height} m box at x = "
-                    f"{obstacle_x} m (keep-out {keep_out} m)", task,
+    half = (strip_length / 2, strip_width / 2, strip_height / 2)
+    ground = terrain.with_boxes([((obstacle_x, 0.0, strip_height / 2), half)])
+    task = _task(params, ref, strip_spheres(obstacle_x, strip_width), ground)
+    return Scenario("traverse", f"{speed} m/s across a {strip_length} x {strip_width} m "
+                    f"strip at x = {obstacle_x} m that may not be landed on", task,
                     sim.plant(params, ground), np.asarray(dynamics.make_state(
                         (0.0, 0.0, z0))), duration, obstacle_x)
+
+
+def strip_spheres(x: float, width: float, depth: float = 0.6, radius: float = 0.7,
+                  spacing: float = 0.4):
+    """Keep-out spheres [(centre, radius), ...] along y, centred `depth` below the ground
+    at x, spaced `spacing` apart over `width` (ends included)."""
+    n = int(np.ceil(width / spacing)) + 1
+    if n > OBSTACLE_SLOTS:
+        raise ValueError(f"a {width} m strip needs {n} keep-out spheres; the tasks have "
+                         f"{OBSTACLE_SLOTS} slots")
+    ys = np.linspace(-width / 2, width / 2, n)
+    return [((x, float(y), -depth), radius) for y in ys]
 
 
 SCENARIOS = {"hop": hop, "hover": hover, "fly": fly, "traverse": traverse}
 
 
+def passage(X, mode, plant_dt: float, ground, min_flight: float = 0.05):
+    """Traverse metrics of a plant trace X [T, 15], mode [T] over the first box of
+    `ground`: touchdowns before the base first comes over the box (its footprint) and
+    after it last leaves it, time in flight above the box, and plant steps in contact
+    while above it. A run that never gets over the box has no hops after it."""
+    touchdowns = sim.contact_phases(mode, plant_dt, min_flight)
+    box_c = np.asarray(ground.box_center)[0]
+    box_h = np.asarray(ground.box_half_size)[0]
+    over = np.all(np.abs(X[:, :2] - box_c[:2]) < box_h[:2], axis=1)
+    idx = np.flatnonzero(over)
+    first, last = (idx[0], idx[-1]) if idx.size else (X.shape[0], X.shape[0])
+    return {"hops_before": int(np.sum(touchdowns < first)),
+            "hops_after": int(np.sum(touchdowns > last)),
+            "flight_over_obstacle_s": float(np.sum(over & (mode == 0)) * plant_dt),
+            "contacts_over_obstacle": int(np.sum(over & (mode > 0)))}
+
+
 def phases_around(result: sim.SimResult, scenario: Scenario, min_flight: float = 0.05):
-    """Hops before / after the keep-out zone and the longest flight [s] over it."""
-    touchdowns = sim.contact_phases(result.mode, result.plant_dt, min_flight)
-    obs = result.obstacles[0]
-    x_td = result.X[touchdowns, 0] if touchdowns.size else np.zeros(0)
-    before = int(np.sum(x_td < obs[0] - obs[3]))
-    after = int(np.sum(x_td > obs[0] + obs[3]))
-    over = np.abs(result.X[:, 0] - obs[0]) < obs[3]
-    on_box = over & (result.mode > 0)
-    return {"hops_before": before, "hops_after": after,
-            "flight_over_obstacle_s": float(np.sum(over & (result.mode == 0))
-                                            * result.plant_dt),
-            "contacts_near_obstacle": int(np.sum(on_box))}
+    """`passage` of a traverse run."""
+    return passage(result.X, result.mode, result.plant_dt, scenario.task.terrain,
+                   min_flight)
 
 
 def check(name: str, summary: dict) -> dict:
@@ -128,11 +158,12 @@ def check(name: str, summary: dict) -> dict:
                                           s["keep_out_violation_m"] <= 0.0),
                 "flight over the obstacle": (s["flight_over_obstacle_s"],
                                              s["flight_over_obstacle_s"] > 0.0
-                                             and s["contacts_near_obstacle"] == 0),
+                                             and s["contacts_over_obstacle"] == 0),
                 ">= 3 hops before": (s["hops_before"], s["hops_before"] >= 3),
                 ">= 3 hops after": (s["hops_after"], s["hops_after"] >= 3)}
     raise ValueError(f"unknown scenario {name!r}")
 
 
 __all__ = ["Scenario", "SCENARIOS", "hop", "hover", "fly", "traverse", "check",
-           "phases_around", "HOP_APEX", "CRUISE_HEIGHT"]
+           "phases_around", "passage", "strip_spheres", "HOP_APEX", "OBSTACLE_SLOTS",
+           "CRUISE_HEIGHT"]

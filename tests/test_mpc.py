@@ -49,7 +49,7 @@ def test_reference_path_interpolates_and_holds():
 
 def test_cost_is_the_papers_objective(params, controller):
     """l(x, u) = ||x - x_ref||_Q^2 + Q_E (E(x) - E_ref)^2 + ||u - u_idle||_R^2, and the
-    terminal term is the state part times the terminal factor."""
+    terminal term is the state part with each entry times its terminal factor."""
     task = _hover_task(params)
     data = controller._data(task, 0.0, jnp.float64)
     x = dynamics.make_state((0.1, -0.2, 1.3), quat.normalize(jnp.array([1.0, 0.1, -0.2, 0.3])),
@@ -65,8 +65,8 @@ def test_cost_is_the_papers_objective(params, controller):
     prob = controller.problem
     assert float(prob.running(x, u, 3, data)) == pytest.approx(expected, rel=1e-12)
     dxN = np.asarray(dynamics.state_difference(x, data.X_ref[-1]))
-    termN = w.terminal * (np.sum(w.state * dxN**2) + w.energy * (E - float(
-        task.reference.energy))**2)
+    termN = np.sum(w.terminal[:-1] * w.state * dxN**2) + w.terminal[-1] * w.energy * (
+        E - float(task.reference.energy))**2
     assert float(prob.terminal(x, data)) == pytest.approx(termN, rel=1e-12)
 
 
@@ -90,10 +90,14 @@ def test_validation_errors(params, controller):
                                      dataclasses.replace(DashParams.default(), body_mass=-1.0)))
     with pytest.raises(ValueError, match="state"):
         controller.validate(task, np.zeros(14))
-    bad = mpc.Weights(-np.ones(14), np.asarray(1.0), np.ones(5), np.asarray(1.0))
+    bad = mpc.Weights(-np.ones(14), np.asarray(1.0), np.ones(5), np.ones(15))
     with pytest.raises(ValueError, match="Weights.state"):
         controller.validate(mpc.Task(task.reference, task.obstacles, task.terrain, bad,
                                      params))
+    scalar_terminal = dataclasses.replace(task.weights, terminal=np.asarray(10.0))
+    with pytest.raises(ValueError, match="terminal"):
+        controller.validate(mpc.Task(task.reference, task.obstacles, task.terrain,
+                                     scalar_terminal, params))
     with pytest.raises(ValueError):
         mpc.obstacles([((0, 0, 0), -0.1)])
     with pytest.raises(ValueError):

@@ -104,14 +104,39 @@ def test_bad_plant_step_rejected():
         sim.SimConfig(plant_dt=0.007).substeps(0.03)
 
 
-@pytest.mark.xfail(strict=True, reason="traverse: forward hopping at 0.3 m/s tips over "
-                   "(issue 5 open; see the closing note)")
 def test_traverse_hops_flies_over_and_hops_again(params, loop):
+    """The README's first command, shortened to 11 s: hops up to the strip, flies over
+    it without a foothold inside the keep-out, hops again after it."""
     controller, config, tick = loop
-    sc = scenarios.traverse(params, duration=8.0, obstacle_x=1.2)
+    sc = scenarios.traverse(params, duration=11.0)
     res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration, config,
                        tick_fn=tick)
     s = sim.summarize(res)
     s.update(scenarios.phases_around(res, sc))
     checks = scenarios.check("traverse", s)
     assert all(ok for _, ok in checks.values()), checks
+    assert s["max_tilt_deg"] < 20.0
+
+
+def test_strip_keep_out_covers_the_strip_and_stays_low(params):
+    """Every foothold on the strip, and on the ground within 5 cm of it, lies inside a
+    keep-out sphere; the spheres rise no more than 0.1 m above the ground, so the robot
+    can pass at its hopping apex; the task has the shared number of slots."""
+    sc = scenarios.traverse(params)
+    obs = sc.task.obstacles
+    c = np.asarray(obs.center)[np.asarray(obs.active) > 0]
+    r = np.asarray(obs.radius)[np.asarray(obs.active) > 0]
+    box_c = np.asarray(sc.task.terrain.box_center)[0]
+    box_h = np.asarray(sc.task.terrain.box_half_size)[0]
+    xs = np.linspace(-box_h[0] - 0.05, box_h[0] + 0.05, 13) + box_c[0]
+    ys = np.linspace(-box_h[1] - 0.05, box_h[1] + 0.05, 61)
+    for z, pad in ((2 * box_h[2], 0.0), (0.0, 0.05)):
+        X, Y = np.meshgrid(xs, ys)
+        on = (np.abs(X - box_c[0]) <= box_h[0] + pad) & (np.abs(Y) <= box_h[1] + pad)
+        pts = np.stack([X[on], Y[on], np.full(on.sum(), z)], axis=1)
+        inside = np.linalg.norm(pts[:, None] - c[None], axis=2) < r[None]
+        assert inside.any(axis=1).all(), z
+    assert np.max(c[:, 2] + r) <= 0.1 + 1e-9
+    assert obs.radius.shape == (scenarios.OBSTACLE_SLOTS,)
+    with pytest.raises(ValueError, match="slots"):
+        scenarios.strip_spheres(2.0, 10.0)
