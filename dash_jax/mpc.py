@@ -232,7 +232,9 @@ class Task:
 class MPCConfig:
     """Static settings (changing one recompiles).
 
-    horizon N and dt [s] (paper: 20 x 0.03 s); iterations: iLQR iterations per tick;
+    horizon N and dt [s] (paper: 20 x 0.03 s); iterations: iLQR iterations per tick (6:
+    with 4, the robot tipped over in closed-loop traverse runs; N = 30 with 6 is as
+    stable and costs 1.6 times the time, see `benchmarks/gait_sweep.py`);
     line_search: step lengths tried; contact: the model's time stepper (its rho is the
     gradient relaxation of Sec. V-C); al_penalty: keep-out penalty; keep_out_margin [m]:
     the plan keeps this much farther from every obstacle than its radius alpha, because
