@@ -121,7 +121,9 @@ def throughput(params, sc, res, sizes, dtype, out):
 
 def run(duration: float, sizes, skip_compile: bool):
     params = DashParams.default()
-    results = {"mpc": {"horizon": 20, "dt": 0.03, "iterations": 4, "solver": "lemke"},
+    cfg = mpc.MPCConfig()
+    results = {"mpc": {"horizon": cfg.horizon, "dt": cfg.dt, "iterations": cfg.iterations,
+                       "solver": cfg.contact.solver},
                "closed_loop_duration_s": duration}
     try:
         _run(params, results, duration, sizes, skip_compile)

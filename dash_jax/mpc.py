@@ -235,8 +235,10 @@ class MPCConfig:
     horizon N and dt [s] (paper: 20 x 0.03 s); iterations: iLQR iterations per tick (6:
     with 4, the robot tipped over in closed-loop traverse runs; N = 30 with 6 is as
     stable and costs 1.6 times the time, see `benchmarks/gait_sweep.py`);
-    line_search: step lengths tried; contact: the model's time stepper (its rho is the
-    gradient relaxation of Sec. V-C); al_penalty: keep-out penalty; keep_out_margin [m]:
+    tolerance: the solve stops early once the expected cost decrease of a full step is
+    below this (absolute, cost units); line_search: step lengths tried; contact: the
+    model's time stepper (its rho is the gradient relaxation of Sec. V-C); al_penalty:
+    keep-out penalty; keep_out_margin [m]:
     the plan keeps this much farther from every obstacle than its radius alpha, because
     the augmented Lagrangian enforces the constraint only approximately within a tick
     and the plant runs between the knots; violation_tolerance [m]: violation of the true
@@ -248,6 +250,7 @@ class MPCConfig:
     horizon: int = 20
     dt: float = 0.03
     iterations: int = 6
+    tolerance: float = 1e-8
     line_search: tuple = (1.0, 0.5, 0.25, 0.1)
     contact: contact.ContactConfig = contact.ContactConfig(rho=1e-2)
     al_penalty: float = 1e3
@@ -272,7 +275,7 @@ class MPCConfig:
                              f"{self.max_reference_distance}")
 
     def ilqr_config(self) -> ilqr.ILQRConfig:
-        return ilqr.ILQRConfig(max_iterations=self.iterations, tolerance=1e-8,
+        return ilqr.ILQRConfig(max_iterations=self.iterations, tolerance=self.tolerance,
                                line_search=self.line_search, al_iterations=1,
                                al_penalty=self.al_penalty, mu_init=1e-4)
 
