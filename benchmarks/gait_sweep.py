@@ -1,16 +1,17 @@
 """Closed-loop sweep of cost weights and references for hopping while moving.
 
-    python benchmarks/gait_sweep.py --duration 8 --grid pitch=20,100 rate=1,10
+    python benchmarks/gait_sweep.py --duration 8 --grid att=20,400 rate=1,10
     python benchmarks/gait_sweep.py --horizon 30 --iterations 6 --grid apex=0.1,0.25
 
 Every combination of the grid values is one robot; all robots run side by side in one
 vmapped, jitted closed loop (`sim.make_tick`) on flat ground, from standing, with a
 velocity command along x that starts after `hold` seconds. Weight knobs are traced, so
-the whole grid shares one compilation; horizon and iterations are static (one run per
-value). Writes benchmarks/results/gait_sweep_<backend>.json: per robot its knob values,
-hops, the time it stayed upright (tilt < 30 deg), maximum tilt while upright, mean
-velocity over the last half, final position error and mean injected thrust. Use a GPU
-(device tool) for grids of more than a few robots; on CPU keep the grid small.
+the whole grid shares one compilation; horizon, iterations and rho are static (one run
+per value; defaults: `mpc.MPCConfig()`'s). Writes
+benchmarks/results/gait_sweep_<backend>.json: per robot its knob values, hops, the time
+it stayed upright (tilt < 30 deg), maximum tilt while upright, mean velocity over the
+last half, final position error and mean injected thrust. Use a GPU (device tool) for
+grids of more than a few robots; on CPU keep the grid small.
 
 Knobs (defaults are `mpc.Weights.default()` and the traverse reference):
   pos     horizontal position weight (x, y)     att    roll/pitch weight
@@ -103,13 +104,14 @@ def metrics(X, mode, thrust, ref, plant_dt, thrust_min):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=8.0)
-    ap.add_argument("--horizon", type=int, default=20)
-    ap.add_argument("--iterations", type=int, default=4)
-    ap.add_argument("--rho", type=float, default=1e-2)
+    base = mpc.MPCConfig()
+    ap.add_argument("--horizon", type=int, default=base.horizon)
+    ap.add_argument("--iterations", type=int, default=base.iterations)
+    ap.add_argument("--rho", type=float, default=base.contact.rho)
     ap.add_argument("--direct-vanes", action="store_true")
     ap.add_argument("--grid", nargs="*", default=[], help="knob=v1,v2,... (see above)")
     ap.add_argument("--obstacle", action="store_true",
-                    help="the traverse box and keep-out sphere in every robot's task")
+                    help="the traverse strip and its keep-out spheres in every robot's task")
     ap.add_argument("--tag", default="", help="suffix of the JSON name")
     args = ap.parse_args()
 
@@ -123,8 +125,8 @@ def main():
               for vals in itertools.product(*axes.values())] or [dict(DEFAULTS)]
 
     params = DashParams.default()
-    cfg = mpc.MPCConfig(horizon=args.horizon, iterations=args.iterations,
-                        contact=dataclasses.replace(mpc.MPCConfig().contact, rho=args.rho))
+    cfg = dataclasses.replace(base, horizon=args.horizon, iterations=args.iterations,
+                              contact=dataclasses.replace(base.contact, rho=args.rho))
     controller = mpc.Controller(cfg)
     sim_cfg = sim.SimConfig(inner_loop=not args.direct_vanes)
     tasks = [task(params, k, args.obstacle) for k in combos]

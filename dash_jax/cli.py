@@ -94,7 +94,8 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
     scenario = scenarios.SCENARIOS[name](params, **kwargs)
     pushes = [(p[0], p[1:]) for p in (args.push or [])]
     plant = sim.plant(params, scenario.plant.terrain, pushes)
-    controller = mpc.Controller(mpc.MPCConfig(iterations=args.iterations))
+    overrides = {} if args.iterations is None else {"iterations": args.iterations}
+    controller = mpc.Controller(mpc.MPCConfig(**overrides))
     config = sim.SimConfig(plant_dt=args.plant_dt, inner_loop=not args.direct_vanes,
                            latency_steps=args.latency_steps,
                            noise=tuple(args.noise) if args.noise else (0.0,) * 4)
@@ -192,7 +193,8 @@ def _add_sim_options(p, default_duration):
                    help="simulated time [s]")
     p.add_argument("--out", default="results", help="output folder")
     p.add_argument("--plant-dt", type=float, default=0.005, help="plant step [s]")
-    p.add_argument("--iterations", type=int, default=4, help="iLQR iterations per tick")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="iLQR iterations per tick (default: MPCConfig's)")
     p.add_argument("--direct-vanes", action="store_true",
                    help="apply the MPC's vane angles (no attitude loop)")
     p.add_argument("--latency-steps", type=int, default=0,

@@ -238,13 +238,12 @@ class MPCConfig:
     tolerance: the solve stops early once the expected cost decrease of a full step is
     below this (absolute, cost units); line_search: step lengths tried; contact: the
     model's time stepper (its rho is the gradient relaxation of Sec. V-C); al_penalty:
-    keep-out penalty; keep_out_margin [m]:
-    the plan keeps this much farther from every obstacle than its radius alpha, because
-    the augmented Lagrangian enforces the constraint only approximately within a tick
-    and the plant runs between the knots; violation_tolerance [m]: violation of the true
-    radius by the plan reported as INFEASIBLE; max_reference_distance [m]: the
-    reference governor; max_state_age [s]; fallback_descent [m/s^2]: downward
-    acceleration of the fallback command.
+    keep-out penalty; keep_out_margin [m]: the plan keeps this much farther from every
+    obstacle than its radius alpha, because the augmented Lagrangian enforces the
+    constraint only approximately within a tick and the plant runs between the knots;
+    violation_tolerance [m]: violation of the true radius by the plan reported as
+    INFEASIBLE; max_reference_distance [m]: the reference governor; max_state_age [s];
+    fallback_descent [m/s^2]: downward acceleration of the fallback command.
     """
 
     horizon: int = 20

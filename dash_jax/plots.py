@@ -80,8 +80,7 @@ def scenario_figures(result, name, out_dir):
     ax[0].axhline(result.thrust_min, color="k", ls=":", label="T_min")
     ax[0].set_ylabel("thrust [N]")
     ax[0].legend(loc="best")
-    effort = np.cumsum(np.abs(result.thrust - result.thrust_min)) * result.plant_dt
-    ax[1].plot(t, effort)
+    ax[1].plot(t, _cumulative_effort(result))
     ax[1].set_ylabel("injected effort [N s]")
     ax[1].set_xlabel("time [s]")
     fig.suptitle(f"{name}: thrust and injected effort  int |T - T_min| dt")
@@ -112,7 +111,7 @@ def effort_comparison_figure(results, path):
     """Cumulative injected effort and energy of several runs {label: SimResult}."""
     fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for label, r in results.items():
-        ax[0].plot(r.t, np.cumsum(np.abs(r.thrust - r.thrust_min)) * r.plant_dt, label=label)
+        ax[0].plot(r.t, _cumulative_effort(r), label=label)
         ax[1].plot(r.t, r.energy, label=label)
     ax[0].set_ylabel("injected effort [N s]")
     ax[1].set_ylabel("mechanical energy [J]")
@@ -120,6 +119,11 @@ def effort_comparison_figure(results, path):
     ax[0].legend(loc="best")
     fig.suptitle("hopping vs hovering")
     return _save(fig, path)
+
+
+def _cumulative_effort(result):
+    """int_0^t |T - T_min| dt [N s] along a run (its end is `sim.injected_effort`)."""
+    return np.cumsum(np.abs(result.thrust - result.thrust_min)) * result.plant_dt
 
 
 def _save(fig, path):
