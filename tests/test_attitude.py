@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dash_jax import attitude, dynamics, quat, sim
+from dash_jax import actuation, attitude, dynamics, quat, sim
 from dash_jax.attitude import AttitudeGains
 
 
@@ -41,8 +41,6 @@ def test_recovers_from_30_degree_tilt_in_hover(params):
         q, _ = dynamics.split(x)
         vanes = attitude.vane_angles(params, thrust, x[3:7], x[11:14], upright,
                                      jnp.zeros(3), gains)
-        from dash_jax import actuation
-
         w = actuation.thrust_wrench(params, thrust, vanes)
         tau = dynamics.generalized_force(params, q, w.force, w.moment)
         x = dynamics.free_step(params, x, tau, dt)
