@@ -13,6 +13,11 @@ the paper's matrix, which reads `l` as the lever for roll/pitch and `h` as the l
 yaw (the test `test_vane_moment_is_cross_product` shows it).
 
 The paper enforces equal motor speeds (W1 = W2, so tau_p = 0); `allocate` does the same.
+
+The controller's decision variables and the plant's actuator input are one vector,
+u = [T_p, alpha_1..4] (`NU` = 5): propeller thrust [N] at equal motor speeds and the four
+vane angles [rad]. `control_wrench` maps it to the body wrench the time stepper takes,
+`control_bounds` gives its box and `idle_control` the cheapest command the motors can hold.
 """
 
 from __future__ import annotations
@@ -23,10 +28,18 @@ import jax.numpy as jnp
 
 from dash_jax.params import DashParams
 
+NU = 5  # u = [T_p, alpha_1..4]
 
 class Wrench(NamedTuple):
     force: jnp.ndarray  # (3,) [N], body frame
     moment: jnp.ndarray  # (3,) [N m], body frame, about the body origin (COM)
+
+
+class MotorCommand(NamedTuple):
+    """Equal motor speeds (2,) [rad/s] within their limits and their ESC pulses (2,) [us]."""
+
+    motor_speeds: jnp.ndarray
+    pwm: jnp.ndarray
 
 
 class Allocation(NamedTuple):
@@ -101,6 +114,28 @@ def thrust_wrench(params: DashParams, thrust, vane_angles) -> Wrench:
     return Wrench(force, moment)
 
 
+def control_wrench(params: DashParams, u):
+    """Body wrench (6,) [force (3) N, moment (3) N m, body frame] of u = [T_p, alpha (4)]:
+    the input of `contact.step`."""
+    w = thrust_wrench(params, u[0], u[1:])
+    return jnp.concatenate([w.force, w.moment])
+
+
+def control_bounds(params: DashParams, dtype=float):
+    """(lower (5,), upper (5,)) of u = [T_p, alpha_1..4]: [T_min, T_max] and
+    +-vane_angle_max."""
+    a = params.vane_angle_max
+    lower = jnp.stack([params.thrust_min, -a, -a, -a, -a]).astype(dtype)
+    upper = jnp.stack([params.thrust_max, a, a, a, a]).astype(dtype)
+    return lower, upper
+
+
+def idle_control(params: DashParams, dtype=float):
+    """u_idle = [T_min, 0, 0, 0, 0]: the cheapest command the motors can hold (the
+    zero of the paper's injected effort |T - T_min|)."""
+    return jnp.zeros(NU, dtype).at[0].set(params.thrust_min)
+
+
 def body_wrench(params: DashParams, motor_speeds, vane_angles) -> Wrench:
     """Total body force T and moment tau (paper, Sec. IV-A) from motor speeds (2,) [rad/s]
     and vane angles (4,) [rad]."""
@@ -126,6 +161,15 @@ def esc_speed(params: DashParams, pwm):
     return jnp.maximum(pwm - params.esc_pwm_offset, 0.0) / params.esc_pwm_gain
 
 
+def motor_command(params: DashParams, thrust) -> MotorCommand:
+    """Equal motor speeds for propeller thrust T_p [N], clipped to [T_min, T_max] (so the
+    speeds stay within their limits), and their PWM pulses."""
+    speed = motor_speed_for_thrust(params, jnp.clip(thrust, params.thrust_min,
+                                                    params.thrust_max))
+    speeds = jnp.stack([speed, speed])
+    return MotorCommand(speeds, esc_pwm(params, speeds))
+
+
 def allocate(params: DashParams, thrust, moment) -> Allocation:
     """Map a desired propeller thrust T_p [N] and body moment (3,) [N m] to commands.
 
@@ -137,10 +181,8 @@ def allocate(params: DashParams, thrust, moment) -> Allocation:
     dtype = jnp.result_type(thrust, moment, float)
     thrust = jnp.asarray(thrust, dtype)
     moment = jnp.asarray(moment, dtype)
-    t_clipped = jnp.clip(thrust, params.thrust_min, params.thrust_max)
-    speed = motor_speed_for_thrust(params, t_clipped)
-    speeds = jnp.stack([speed, speed])
-    t_achieved = propeller_thrust(params, speeds)
+    motors = motor_command(params, thrust)
+    t_achieved = propeller_thrust(params, motors.motor_speeds)
     L = vane_moment_matrix(params).astype(dtype)
     alpha = jnp.linalg.pinv(L) @ moment / (params.vane_gain * t_achieved)
     peak = jnp.max(jnp.abs(alpha))
@@ -148,9 +190,9 @@ def allocate(params: DashParams, thrust, moment) -> Allocation:
     alpha = alpha * scale
     achieved = thrust_wrench(params, t_achieved, alpha).moment
     return Allocation(
-        motor_speeds=speeds,
+        motor_speeds=motors.motor_speeds,
         vane_angles=alpha,
-        pwm=esc_pwm(params, speeds),
+        pwm=motors.pwm,
         thrust=t_achieved,
         moment=achieved,
         thrust_saturated=(thrust < params.thrust_min) | (thrust > params.thrust_max),

@@ -60,8 +60,14 @@ def moment(params: DashParams, q, omega, q_desired, omega_desired, gains: Attitu
 
 def vane_angles(params: DashParams, thrust, q, omega, q_desired, omega_desired,
                 gains: AttitudeGains, feedforward=None):
-    """Vane angles (4,) [rad] realising `moment` at propeller thrust T_p [N]."""
+    """Vane angles (4,) [rad] realising `moment` at propeller thrust T_p [N].
+
+    A non-finite measurement (q or omega) gives the feedforward moment alone (the MPC's
+    planned vanes), or zero moment without one: never a NaN vane angle."""
     tau = moment(params, q, omega, q_desired, omega_desired, gains, feedforward)
+    safe = jnp.zeros(3, tau.dtype) if feedforward is None else feedforward
+    safe = jnp.where(jnp.all(jnp.isfinite(safe)), safe, 0.0)
+    tau = jnp.where(jnp.all(jnp.isfinite(tau)), tau, safe)
     return actuation.allocate(params, thrust, tau).vane_angles
 
 

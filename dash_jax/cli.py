@@ -13,7 +13,7 @@ def _flight(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from dash_jax import DashParams, actuation, dynamics, plots
+    from dash_jax import DashParams, actuation, dynamics, plots, state
 
     params = DashParams.default().validate()
     weight = float(params.total_mass * params.gravity)
@@ -22,12 +22,12 @@ def _flight(args) -> int:
     dt, n = 0.001, int(args.duration / 0.001)
 
     def step(x, _):
-        q, _ = dynamics.split(x)
+        q, _ = state.split(x)
         tau = dynamics.generalized_force(params, q, wrench.force, wrench.moment)
         x = dynamics.free_step(params, x, tau, dt)
         return x, x
 
-    x0 = dynamics.make_state((0.0, 0.0, 1.0))
+    x0 = state.make_state((0.0, 0.0, 1.0))
     print(f"free flight: thrust {float(alloc.thrust):.2f} N ({args.thrust_ratio:.2f} x weight),"
           f" motors {float(alloc.motor_speeds[0]):.0f} rad/s (PWM {float(alloc.pwm[0]):.0f} us),"
           f" vanes {np.round(np.asarray(alloc.vane_angles), 4)} rad")
@@ -37,8 +37,8 @@ def _flight(args) -> int:
     print(f"simulated {args.duration:.1f} s in {time.perf_counter() - start:.2f} s")
     t = np.arange(1, n + 1) * dt
     expected = 0.5 * (args.thrust_ratio - 1) * float(params.gravity) * args.duration**2
-    print(f"height gain {xs[-1, 2] - 1.0:+.4f} m (point-mass prediction {expected:+.4f} m), "
-          f"yaw rate {xs[-1, 13]:.3f} rad/s")
+    print(f"height gain {state.position(xs[-1])[2] - 1.0:+.4f} m (point-mass prediction "
+          f"{expected:+.4f} m), yaw rate {state.body_rate(xs[-1])[2]:.3f} rad/s")
     os.makedirs(args.out, exist_ok=True)
     path = plots.trajectory_figure(t, xs, "free flight", os.path.join(args.out, "flight.png"))
     print(f"plot saved to {path}")
@@ -52,7 +52,7 @@ def _progress(name: str, quiet: bool, plant_dt: float):
     def report(i, ticks, log):
         import numpy as np
 
-        from dash_jax.sim import contact_phases
+        from dash_jax.metrics import contact_phases
 
         state["modes"].append(np.asarray(log.mode))
         if quiet or (i % 10 and i != ticks - 1):
@@ -87,7 +87,7 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
     import jax
     import numpy as np
 
-    from dash_jax import DashParams, mpc, scenarios, sim
+    from dash_jax import DashParams, metrics, mpc, scenarios, sim
 
     params = DashParams.default().validate() if params is None else params
     kwargs = {} if duration is None else {"duration": duration}
@@ -109,7 +109,7 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
     result = sim.simulate(controller, scenario.task, plant, x0, scenario.duration, config,
                           seed=args.seed, progress=_progress(name, args.quiet, config.plant_dt),
                           tick_fn=tick_fn)
-    summary = sim.summarize(result)
+    summary = metrics.summarize(result)
     if name == "traverse":
         summary.update(scenarios.phases_around(result, scenario))
     summary["checks"] = {k: {"value": v, "passed": bool(ok)} for k, (v, ok) in
@@ -145,6 +145,7 @@ def _print_summary(name, summary, figures):
             continue
         print(f"  {label:<30s} {fmt.format(*[summary[k] for k in keys])}")
     print(f"  {'controller status':<30s} {summary['controller_status']}")
+    print(f"  {'plant step status':<30s} {summary['plant_step_status']}")
     for label, check in summary["checks"].items():
         print(f"  [{'PASS' if check['passed'] else 'FAIL'}] {label} "
               f"({check['value']:.4g})")

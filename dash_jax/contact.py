@@ -34,7 +34,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dash_jax import dynamics, lcp, quat
+from dash_jax import actuation, dynamics, lcp, state
 from dash_jax.params import DashParams
 from dash_jax.terrain import Terrain, signed_distance
 
@@ -167,15 +167,13 @@ def _impulses(z, nd):
 
 
 def input_ok(x, u, dt=1.0):
-    """True where the state and input are usable: finite, unit quaternion, dt > 0."""
-    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(u)) & jnp.isfinite(dt)
-    norm = jnp.linalg.norm(jnp.where(jnp.isfinite(x[3:7]), x[3:7], 0.0))
-    return finite & (jnp.abs(norm - 1.0) <= quat.UNIT_TOLERANCE) & (dt > 0)
+    """True where a step's input is usable: a valid state (`state.is_valid`), a finite
+    input u and a finite dt > 0."""
+    return state.is_valid(x) & jnp.all(jnp.isfinite(u)) & jnp.isfinite(dt) & (dt > 0)
 
 
 def _check_static(x, u, dt):
-    if x.shape[-1] != dynamics.NX:
-        raise ValueError(f"state must have {dynamics.NX} entries, got shape {x.shape}")
+    state.check_shape(x)
     if u.shape[-1] != 6:
         raise ValueError(f"input must be a body wrench of 6 entries, got shape {u.shape}")
     if isinstance(dt, (int, float)) and not dt > 0:
@@ -190,12 +188,11 @@ def step(params: DashParams, x, u, dt, terrain: Terrain,
     u = jnp.asarray(u, x.dtype)
     _check_static(x, u, dt)
     ok = input_ok(x, u, dt)
-    safe_x = dynamics.make_state((0.0, 0.0, 100.0), dtype=x.dtype)
+    safe_x = state.make_state((0.0, 0.0, 100.0), dtype=x.dtype)
     xs = jnp.where(ok, x, safe_x)
     us = jnp.where(ok, u, 0.0)
     dts = jnp.where(ok, dt, 1e-3).astype(x.dtype)
-    q, v = dynamics.split(xs)
-    q = q.at[3:7].set(quat.normalize(q[3:7]))
+    q, v = state.split(state.normalized(xs))
     nd = config.friction_directions
     prob = build_lcp(params, q, v, us, dts, terrain, config)
     sol = lcp.solve(prob.M, prob.q, config.lcp_config(), rho=config.rho,
@@ -203,7 +200,7 @@ def step(params: DashParams, x, u, dt, terrain: Terrain,
     impulses = _impulses(sol.z, nd)
     v_next = prob.v_free + prob.Minv_Gt @ impulses
     q_next = dynamics.integrate_configuration(q, v_next, dts)
-    x_next = jnp.concatenate([q_next, v_next])
+    x_next = state.join(q_next, v_next)
     x_next = jnp.where(ok, x_next, x)
     lam_n = sol.z[0]
     closed = lam_n > config.mode_threshold
@@ -216,6 +213,15 @@ def step(params: DashParams, x, u, dt, terrain: Terrain,
     info = StepInfo(lam_n, prob.D @ sol.z[1:nd + 1], sol.z[nd + 2:], prob.phi,
                     mode.astype(jnp.int32), sol, status.astype(jnp.int32))
     return x_next, info
+
+
+def actuated_step(params: DashParams, x, u, dt, terrain: Terrain,
+                  config: ContactConfig = ContactConfig()):
+    """One step under the actuator command u = [T_p, alpha_1..4] (5,) (thrust [N], vane
+    angles [rad]) instead of a wrench: x+ = LCP(x, wrench(u)) (paper eq. 17), the model
+    the MPC plans with and the plant's physics. Returns (x+ (15,), StepInfo)."""
+    return step(params, x, actuation.control_wrench(params, jnp.asarray(u)), dt, terrain,
+                config)
 
 
 def rollout(params: DashParams, x0, U, dt, terrain: Terrain,

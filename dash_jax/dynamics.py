@@ -3,7 +3,8 @@
 Configuration q (8,) = [p (3, world, body origin), quat (4, w-x-y-z, world <- body),
 s (1, leg compression along body +z)] and velocity v (7,) = [p_dot (3, world),
 omega (3, body), s_dot (1)]: exactly MuJoCo's qpos/qvel for a free joint plus a slide
-joint (`mjx_model.make_mjcf`). State x = [q, v] (15,), tangent dimension 14.
+joint (`mjx_model.make_mjcf`). State x = [q, v] (15,), tangent dimension 14; the layout
+lives in `state.py`.
 
 Two bodies: the rigid part (mass m_b, inertia I_b about the body origin, its COM) and the
 lower leg (mass m_l, inertia I_l about its COM r_l(s) = leg_com + s e_z). With
@@ -27,16 +28,9 @@ import jax.numpy as jnp
 
 from dash_jax import quat
 from dash_jax.params import DashParams
+from dash_jax.state import NV, Q_LEG, Q_POSITION, Q_QUATERNION, V_ANGULAR, V_LEG, V_LINEAR, split
 
-NQ, NV = 8, 7
-NX, NDX = NQ + NV, 2 * NV
-Q_LEG, V_LEG = 7, 6  # index of the leg coordinate in q and in v
 EZ = (0.0, 0.0, 1.0)
-
-
-def split(x):
-    """x (15,) -> q (8,), v (7,)."""
-    return x[:NQ], x[NQ:]
 
 
 def skew(r):
@@ -59,11 +53,12 @@ def _leg_com(params, q):
 
 def mass_matrix(params: DashParams, q):
     """M(q) (7, 7) [kg, kg m, kg m^2], MuJoCo's `mj_fullM` for the same model."""
-    R = quat.to_matrix(q[3:7])
+    R = quat.to_matrix(q[Q_QUATERNION])
     ez = _ez(q.dtype)
     Jb = _point_jacobian(R, jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype))
     Jl = _point_jacobian(R, _leg_com(params, q), ez)
-    rot = jnp.zeros((NV, NV), q.dtype).at[3:6, 3:6].set(params.body_inertia + params.leg_inertia)
+    rot = jnp.zeros((NV, NV), q.dtype).at[V_ANGULAR, V_ANGULAR].set(
+        params.body_inertia + params.leg_inertia)
     return params.body_mass * Jb.T @ Jb + params.leg_mass * Jl.T @ Jl + rot
 
 
@@ -79,19 +74,19 @@ def bias_forces(params: DashParams, q, v, *, include_damping: bool = True):
     Equals MuJoCo's `qfrc_bias - qfrc_spring - qfrc_damper`. `include_damping=False` leaves
     the damper out (the time stepper treats it implicitly, as MuJoCo's Euler integrator).
     """
-    R = quat.to_matrix(q[3:7])
+    R = quat.to_matrix(q[Q_QUATERNION])
     ez = _ez(q.dtype)
-    w, sd = v[3:6], v[V_LEG]
+    w, sd = v[V_ANGULAR], v[V_LEG]
     g = params.gravity * ez
     h = jnp.zeros(NV, q.dtype)
     # rigid part: COM at the origin, so c_b = 0
-    h = h.at[:3].add(params.body_mass * g)
+    h = h.at[V_LINEAR].add(params.body_mass * g)
     rl = _leg_com(params, q)
     Jl = _point_jacobian(R, rl, ez)
     cl = jnp.cross(w, jnp.cross(w, rl)) + 2.0 * jnp.cross(w, sd * ez)
     h = h + params.leg_mass * Jl.T @ (R @ cl + g)
     inertia = params.body_inertia + params.leg_inertia
-    h = h.at[3:6].add(jnp.cross(w, inertia @ w))
+    h = h.at[V_ANGULAR].add(jnp.cross(w, inertia @ w))
     if include_damping:
         leg = spring_force(params, q, v)
     else:
@@ -101,13 +96,13 @@ def bias_forces(params: DashParams, q, v, *, include_damping: bool = True):
 
 def foot_position(params: DashParams, q):
     """(3,) [m] world position of the foot point (bottom of the foot)."""
-    R = quat.to_matrix(q[3:7])
-    return q[:3] + R @ (params.foot_offset + q[Q_LEG] * _ez(q.dtype))
+    R = quat.to_matrix(q[Q_QUATERNION])
+    return q[Q_POSITION] + R @ (params.foot_offset + q[Q_LEG] * _ez(q.dtype))
 
 
 def foot_jacobian(params: DashParams, q):
     """(3, 7) world-frame Jacobian of the foot point: foot velocity = J(q) v (mj_jac)."""
-    R = quat.to_matrix(q[3:7])
+    R = quat.to_matrix(q[Q_QUATERNION])
     ez = _ez(q.dtype)
     return _point_jacobian(R, params.foot_offset + q[Q_LEG] * ez, ez)
 
@@ -125,7 +120,7 @@ def leg_limit_jacobian(dtype=float):
 def generalized_force(params: DashParams, q, force, moment):
     """u_r (7,) = [R T, tau, 0] for a body-frame force T (3,) [N] and moment tau (3,) [N m]."""
     del params
-    R = quat.to_matrix(q[3:7])
+    R = quat.to_matrix(q[Q_QUATERNION])
     return jnp.concatenate([R @ force, moment, jnp.zeros(1, q.dtype)])
 
 
@@ -159,10 +154,10 @@ def free_step(params: DashParams, x, tau, dt):
 
 def mechanical_energy(params: DashParams, q, v):
     """E = 1/2 v^T M v + sum_i m_i g z_i + 1/2 k (s - s_rest)^2 [J]."""
-    R = quat.to_matrix(q[3:7])
+    R = quat.to_matrix(q[Q_QUATERNION])
     kinetic = 0.5 * v @ mass_matrix(params, q) @ v
-    z_leg = q[2] + (R @ _leg_com(params, q))[2]
-    potential = params.gravity * (params.body_mass * q[2] + params.leg_mass * z_leg)
+    z_leg = q[Q_POSITION][2] + (R @ _leg_com(params, q))[2]
+    potential = params.gravity * (params.body_mass * q[Q_POSITION][2] + params.leg_mass * z_leg)
     spring = 0.5 * params.spring_stiffness * (q[Q_LEG] - params.spring_rest) ** 2
     return kinetic + potential + spring
 
@@ -186,33 +181,9 @@ def impact_map(params: DashParams, q, v, J):
 
 def integrate_configuration(q, v, dt):
     """q+ = q (+) dt v: positions and leg by Euler, quaternion on the manifold."""
-    return jnp.concatenate(
-        [q[:3] + dt * v[:3], quat.integrate(q[3:7], v[3:6], dt), q[Q_LEG:] + dt * v[V_LEG:]]
-    )
-
-
-def state_difference(x1, x0):
-    """(14,) tangent vector d with x1 = x0 (+) d: [dp, body rotation vector, ds, dv]."""
-    q1, v1 = split(x1)
-    q0, v0 = split(x0)
-    return jnp.concatenate(
-        [q1[:3] - q0[:3], quat.difference(q1[3:7], q0[3:7]), q1[Q_LEG:] - q0[Q_LEG:], v1 - v0]
-    )
-
-
-def state_retract(x, d):
-    """x (+) d for a tangent vector d (14,); inverse of `state_difference`."""
-    q, v = split(x)
-    qn = jnp.concatenate([q[:3] + d[:3], quat.retract(q[3:7], d[3:6]), q[Q_LEG:] + d[6:7]])
-    return jnp.concatenate([qn, v + d[NV:]])
-
-
-def make_state(position=(0.0, 0.0, 1.0), quaternion=(1.0, 0.0, 0.0, 0.0), leg=0.0,
-               velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0), leg_rate=0.0,
-               dtype=float):
-    """Build x (15,) from named parts (world position [m], quaternion, leg [m], ...)."""
-    parts = [position, quaternion, [leg], velocity, angular_velocity, [leg_rate]]
-    return jnp.concatenate([jnp.asarray(p, dtype=dtype).reshape(-1) for p in parts])
+    return jnp.concatenate([q[Q_POSITION] + dt * v[V_LINEAR],
+                            quat.integrate(q[Q_QUATERNION], v[V_ANGULAR], dt),
+                            q[Q_LEG:] + dt * v[V_LEG:]])
 
 
 def standing_height(params: DashParams):

@@ -117,6 +117,7 @@ def _field(default, doc):
     return dataclasses.field(default=default, metadata={"doc": doc})
 
 
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class DashParams:
     """Physical parameters. Every field is an array leaf (traced under jit).
@@ -325,13 +326,6 @@ class DashParams:
                     f"{float(self.pwm_max)}]"
                 )
         return self
-
-
-jax.tree_util.register_dataclass(
-    DashParams,
-    data_fields=[f.name for f in dataclasses.fields(DashParams)],
-    meta_fields=[],
-)
 
 
 def describe(params: DashParams) -> str:

@@ -1,12 +1,23 @@
-"""Matplotlib figures of simulation results (headless: the Agg backend)."""
+"""Matplotlib figures of simulation results, saved as PNG.
+
+Figures are built as `matplotlib.figure.Figure` objects, not through pyplot, so drawing
+needs no GUI backend and importing this module leaves the user's backend (a notebook's
+inline one, say) as it was. Every function returns the path it saved to.
+"""
 
 from __future__ import annotations
 
-import matplotlib
+import os
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
+
+from dash_jax import metrics, state
+
+
+def _subplots(rows=1, figsize=(9, 4), sharex=True):
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(rows, 1, sharex=sharex)
 
 
 def _position_velocity(ax_p, ax_v, t, x, reference=None):
@@ -18,7 +29,7 @@ def _position_velocity(ax_p, ax_v, t, x, reference=None):
     ax_p.set_ylabel("position [m]" + (" (dashed: ref.)" if reference is not None else ""))
     ax_p.legend(loc="best")
     for i, axis in enumerate(("vx", "vy", "vz")):
-        ax_v.plot(t, x[:, 8 + i], label=axis)
+        ax_v.plot(t, state.velocity(x)[:, i], label=axis)
     ax_v.set_ylabel("velocity [m/s]")
     ax_v.legend(loc="best")
 
@@ -30,9 +41,9 @@ def trajectory_figure(t, x, title, path, extra=None):
     """
     x = np.asarray(x)
     rows = 3 + (1 if extra else 0)
-    fig, ax = plt.subplots(rows, 1, figsize=(8, 2.4 * rows), sharex=True)
+    fig, ax = _subplots(rows, figsize=(8, 2.4 * rows))
     _position_velocity(ax[0], ax[1], t, x)
-    ax[2].plot(t, x[:, 7] * 100)
+    ax[2].plot(t, state.leg(x) * 100)
     ax[2].set_ylabel("leg compression [cm]")
     if extra:
         for label, values in extra:
@@ -56,18 +67,14 @@ def scenario_figures(result, name, out_dir):
     """The four figures of a closed-loop run (a `sim.SimResult`), saved as PNG in
     out_dir: trajectory, thrust and effort, energy, contact/mode timeline. Returns the
     paths."""
-    import os
-
-    from dash_jax import sim
-
     t, X = result.t, result.X
     stance = result.mode > 0
     paths = []
 
-    fig, ax = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    fig, ax = _subplots(3, figsize=(9, 7.5))
     _position_velocity(ax[0], ax[1], t, X, result.reference)
-    ax[2].plot(t, np.degrees(sim.tilt(X)), label="tilt [deg]")
-    ax[2].plot(t, X[:, 7] * 100, label="leg compression [cm]")
+    ax[2].plot(t, np.degrees(metrics.tilt(X)), label="tilt [deg]")
+    ax[2].plot(t, state.leg(X) * 100, label="leg compression [cm]")
     ax[2].legend(loc="best")
     ax[-1].set_xlabel("time [s]")
     for a in ax:
@@ -75,7 +82,7 @@ def scenario_figures(result, name, out_dir):
     fig.suptitle(f"{name}: trajectory (green: stance)")
     paths.append(_save(fig, os.path.join(out_dir, f"{name}_trajectory.png")))
 
-    fig, ax = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    fig, ax = _subplots(2, figsize=(9, 5))
     ax[0].plot(t, result.thrust, label="thrust T_p")
     ax[0].axhline(result.thrust_min, color="k", ls=":", label="T_min")
     ax[0].set_ylabel("thrust [N]")
@@ -86,7 +93,7 @@ def scenario_figures(result, name, out_dir):
     fig.suptitle(f"{name}: thrust and injected effort  int |T - T_min| dt")
     paths.append(_save(fig, os.path.join(out_dir, f"{name}_thrust.png")))
 
-    fig, ax = plt.subplots(figsize=(9, 3.5))
+    fig, ax = _subplots(1, figsize=(9, 3.5))
     ax.plot(t, result.energy)
     _contact_bands(ax, t, stance)
     ax.set_xlabel("time [s]")
@@ -94,7 +101,7 @@ def scenario_figures(result, name, out_dir):
     fig.suptitle(f"{name}: mechanical energy (green: stance)")
     paths.append(_save(fig, os.path.join(out_dir, f"{name}_energy.png")))
 
-    fig, ax = plt.subplots(2, 1, figsize=(9, 4), sharex=True)
+    fig, ax = _subplots(2, figsize=(9, 4))
     ax[0].step(t, result.mode, where="post")
     ax[0].set_yticks([0, 1, 2], ["flight", "stick", "slide"])
     ax[0].set_ylabel("contact mode")
@@ -109,7 +116,7 @@ def scenario_figures(result, name, out_dir):
 
 def effort_comparison_figure(results, path):
     """Cumulative injected effort and energy of several runs {label: SimResult}."""
-    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, ax = _subplots(2, figsize=(9, 6))
     for label, r in results.items():
         ax[0].plot(r.t, _cumulative_effort(r), label=label)
         ax[1].plot(r.t, r.energy, label=label)
@@ -122,12 +129,10 @@ def effort_comparison_figure(results, path):
 
 
 def _cumulative_effort(result):
-    """int_0^t |T - T_min| dt [N s] along a run (its end is `sim.injected_effort`)."""
-    return np.cumsum(np.abs(result.thrust - result.thrust_min)) * result.plant_dt
+    return metrics.cumulative_effort(result.thrust, result.thrust_min, result.plant_dt)
 
 
 def _save(fig, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

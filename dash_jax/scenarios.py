@@ -1,6 +1,6 @@
 """The paper's experiments as closed-loop scenarios (paper, Sec. VI).
 
-Every scenario uses the same controller (`mpc.Controller`, `mpc.Weights.default()`); only
+Every scenario uses the same controller (`mpc.Controller`, `task.Weights.default()`); only
 the reference, the obstacles and the terrain differ:
 
 - hop: position hold near the standing height with the energy target of a 10 cm hop;
@@ -20,7 +20,8 @@ import dataclasses
 
 import numpy as np
 
-from dash_jax import dynamics, mpc, sim, terrain
+from dash_jax import dynamics, metrics, sim, state, terrain
+from dash_jax import task as task_lib
 from dash_jax.params import DashParams
 
 HOP_APEX = 0.10  # [m] energy target of hopping: a 10 cm hop
@@ -34,7 +35,7 @@ class Scenario:
 
     name: str
     description: str
-    task: mpc.Task
+    task: task_lib.Task
     plant: sim.Plant
     x0: np.ndarray
     duration: float
@@ -43,36 +44,37 @@ class Scenario:
 
 def _task(params, reference, spheres=(), ground=None):
     ground = terrain.flat() if ground is None else ground
-    return mpc.Task(reference, mpc.obstacles(spheres, OBSTACLE_SLOTS), ground,
-                    mpc.Weights.default(), params)
+    return task_lib.Task(reference, task_lib.obstacles(spheres, OBSTACLE_SLOTS), ground,
+                         task_lib.Weights.default(), params)
 
 
 def hop(params: DashParams, duration: float = 10.0) -> Scenario:
     z0 = float(dynamics.standing_height(params))
-    ref = mpc.position_hold([0.0, 0.0, z0 + HOP_APEX / 2], mpc.hop_energy(params, HOP_APEX))
+    ref = task_lib.position_hold([0.0, 0.0, z0 + HOP_APEX / 2],
+                                 task_lib.hop_energy(params, HOP_APEX))
     task = _task(params, ref)
     return Scenario("hop", "in-place hopping, position hold", task,
-                    sim.plant(params, task.terrain), np.asarray(dynamics.make_state(
+                    sim.plant(params, task.terrain), np.asarray(state.make_state(
                         (0.0, 0.0, z0))), duration)
 
 
 def hover(params: DashParams, duration: float = 8.0) -> Scenario:
     z0 = float(dynamics.standing_height(params))
-    ref = mpc.position_hold([0.0, 0.0, CRUISE_HEIGHT], mpc.rest_energy(params,
+    ref = task_lib.position_hold([0.0, 0.0, CRUISE_HEIGHT], task_lib.rest_energy(params,
                                                                        CRUISE_HEIGHT))
     task = _task(params, ref)
     return Scenario("hover", f"take off and hover at {CRUISE_HEIGHT} m, position hold",
                     task, sim.plant(params, task.terrain),
-                    np.asarray(dynamics.make_state((0.0, 0.0, z0))), duration)
+                    np.asarray(state.make_state((0.0, 0.0, z0))), duration)
 
 
 def fly(params: DashParams, duration: float = 8.0, speed: float = 0.5) -> Scenario:
-    ref = mpc.velocity_command([0.0, 0.0, CRUISE_HEIGHT], [speed, 0.0, 0.0], 60.0,
-                               mpc.rest_energy(params, CRUISE_HEIGHT, speed))
+    ref = task_lib.velocity_command([0.0, 0.0, CRUISE_HEIGHT], [speed, 0.0, 0.0], 60.0,
+                               task_lib.rest_energy(params, CRUISE_HEIGHT, speed))
     task = _task(params, ref)
     return Scenario("fly", f"flight at {speed} m/s, {CRUISE_HEIGHT} m up", task,
                     sim.plant(params, task.terrain),
-                    np.asarray(dynamics.make_state((0.0, 0.0, CRUISE_HEIGHT))), duration)
+                    np.asarray(state.make_state((0.0, 0.0, CRUISE_HEIGHT))), duration)
 
 
 def traverse(params: DashParams, duration: float = 14.0, speed: float = 0.3,
@@ -90,15 +92,15 @@ def traverse(params: DashParams, duration: float = 14.0, speed: float = 0.3,
     its side or around it instead of over it.
     """
     z0 = float(dynamics.standing_height(params))
-    energy = mpc.hop_energy(params, HOP_APEX) + 0.5 * params.total_mass * speed**2
-    ref = mpc.velocity_command([0.0, 0.0, z0 + HOP_APEX / 2], [speed, 0.0, 0.0], 60.0,
+    energy = task_lib.hop_energy(params, HOP_APEX) + 0.5 * params.total_mass * speed**2
+    ref = task_lib.velocity_command([0.0, 0.0, z0 + HOP_APEX / 2], [speed, 0.0, 0.0], 60.0,
                                energy)
     half = (strip_length / 2, strip_width / 2, strip_height / 2)
     ground = terrain.with_boxes([((obstacle_x, 0.0, strip_height / 2), half)])
     task = _task(params, ref, strip_spheres(obstacle_x, strip_width), ground)
     return Scenario("traverse", f"{speed} m/s across a {strip_length} x {strip_width} m "
                     f"strip at x = {obstacle_x} m that may not be landed on", task,
-                    sim.plant(params, ground), np.asarray(dynamics.make_state(
+                    sim.plant(params, ground), np.asarray(state.make_state(
                         (0.0, 0.0, z0))), duration, obstacle_x)
 
 
@@ -117,27 +119,11 @@ def strip_spheres(x: float, width: float, depth: float = 0.6, radius: float = 0.
 SCENARIOS = {"hop": hop, "hover": hover, "fly": fly, "traverse": traverse}
 
 
-def passage(X, mode, plant_dt: float, ground, min_flight: float = 0.05):
-    """Traverse metrics of a plant trace X [T, 15], mode [T] over the first box of
-    `ground`: touchdowns before the base first comes over the box (its footprint) and
-    after it last leaves it, time in flight above the box, and plant steps in contact
-    while above it. A run that never gets over the box has no hops after it."""
-    touchdowns = sim.contact_phases(mode, plant_dt, min_flight)
-    box_c = np.asarray(ground.box_center)[0]
-    box_h = np.asarray(ground.box_half_size)[0]
-    over = np.all(np.abs(X[:, :2] - box_c[:2]) < box_h[:2], axis=1)
-    idx = np.flatnonzero(over)
-    first, last = (idx[0], idx[-1]) if idx.size else (X.shape[0], X.shape[0])
-    return {"hops_before": int(np.sum(touchdowns < first)),
-            "hops_after": int(np.sum(touchdowns > last)),
-            "flight_over_obstacle_s": float(np.sum(over & (mode == 0)) * plant_dt),
-            "contacts_over_obstacle": int(np.sum(over & (mode > 0)))}
-
-
-def phases_around(result: sim.SimResult, scenario: Scenario, min_flight: float = 0.05):
-    """`passage` of a traverse run."""
-    return passage(result.X, result.mode, result.plant_dt, scenario.task.terrain,
-                   min_flight)
+def phases_around(result: sim.SimResult, scenario: Scenario,
+                  min_flight: float = metrics.MIN_FLIGHT):
+    """`metrics.passage` of a traverse run over its strip."""
+    return metrics.passage(result.X, result.mode, result.plant_dt, scenario.task.terrain,
+                           min_flight)
 
 
 def check(name: str, summary: dict) -> dict:
@@ -165,5 +151,5 @@ def check(name: str, summary: dict) -> dict:
 
 
 __all__ = ["Scenario", "SCENARIOS", "hop", "hover", "fly", "traverse", "check",
-           "phases_around", "passage", "strip_spheres", "HOP_APEX", "OBSTACLE_SLOTS",
+           "phases_around", "strip_spheres", "HOP_APEX", "OBSTACLE_SLOTS",
            "CRUISE_HEIGHT"]

@@ -12,10 +12,8 @@ One control tick (`tick`, jitted) is: measure (optional Gaussian noise), MPC ste
 to the plant. `simulate` calls it in a Python loop, which gives progress output and
 lets a deploy script use the same controller call.
 
-Metrics (`summarize`): the paper's injected control effort integral |T(t) - T_min| dt,
-hop count (touchdowns after a flight phase of at least `min_flight` s), mechanical
-energy, contact timeline, position / velocity tracking error (whole run and the second
-half, the steady part), maximum tilt, keep-out clearance, controller status counts.
+The result (`SimResult`) keeps every trace a tick logs, including the plant's step
+status (an LCP failure in the plant reaches the summary); its metrics are in `metrics`.
 """
 
 from __future__ import annotations
@@ -29,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dash_jax import attitude, contact, dynamics, mpc, quat
+from dash_jax import actuation, attitude, contact, dynamics, metrics, mpc, state
+from dash_jax import task as task_lib
 from dash_jax.params import DashParams
 from dash_jax.terrain import Terrain
 
@@ -105,15 +104,16 @@ class TickLog(NamedTuple):
     keep_out: jnp.ndarray
 
 
-def _measure(x, key, noise):
+def measure(x, key, noise):
+    """The measured state: x (+) d with Gaussian d (14,) of standard deviations
+    noise = (position [m], orientation [rad], velocity [m/s], body rate [rad/s]); the leg
+    is measured exactly."""
     if not any(noise):
         return x
-    s = jnp.asarray(noise, x.dtype)
-    e = jax.random.normal(key, (12,), x.dtype)
-    q = x[3:7]
-    q = quat.retract(q, s[1] * e[3:6])
-    return jnp.concatenate([x[:3] + s[0] * e[:3], q, x[7:8], x[8:11] + s[2] * e[6:9],
-                            x[11:14] + s[3] * e[9:12], x[14:]])
+    s = state.tangent(position=noise[0], rotation=noise[1], velocity=noise[2],
+                      body_rate=noise[3])
+    e = jax.random.normal(key, (state.NDX,), x.dtype)
+    return state.retract(x, jnp.asarray(s, x.dtype) * e)
 
 
 def make_tick(controller: mpc.Controller, config: SimConfig):
@@ -126,23 +126,23 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
         cmd, t = inputs
         params = pl.params
         if config.inner_loop:
-            ff = mpc.wrench(params, jnp.concatenate([cmd.thrust[None], cmd.vane_angles]))[3:]
-            vanes = attitude.vane_angles(params, cmd.thrust, x[3:7], x[11:14],
-                                         cmd.orientation, cmd.angular_velocity,
-                                         config.gains, feedforward=ff)
+            ff = actuation.thrust_wrench(params, cmd.thrust, cmd.vane_angles).moment
+            vanes = attitude.vane_angles(params, cmd.thrust, state.quaternion(x),
+                                         state.body_rate(x), cmd.orientation,
+                                         cmd.angular_velocity, config.gains, feedforward=ff)
         else:
             vanes = cmd.vane_angles
         u = jnp.concatenate([cmd.thrust[None], vanes])
-        x_next, info = contact.step(params, x, mpc.wrench(params, u), pdt, pl.terrain,
-                                    config.plant_contact)
+        x_next, info = contact.actuated_step(params, x, u, pdt, pl.terrain,
+                                             config.plant_contact)
         due = (pl.push_times >= t) & (pl.push_times < t + pdt)
-        x_next = x_next.at[8:11].add(jnp.sum(jnp.where(due[:, None], pl.push_velocity, 0.0),
-                                             axis=0))
+        push = jnp.sum(jnp.where(due[:, None], pl.push_velocity, 0.0), axis=0)
+        x_next = state.replace(x_next, velocity=state.velocity(x_next) + push)
         return x_next, (x_next, cmd.thrust, vanes, info.mode, info.status)
 
-    def tick(pl: Plant, task: mpc.Task, carry: Carry, t):
+    def tick(pl: Plant, task: task_lib.Task, carry: Carry, t):
         key, sub = jax.random.split(carry.key)
-        y = _measure(carry.x, sub, config.noise)
+        y = measure(carry.x, sub, config.noise)
         command, cstate, info = controller.step(task, y, t, carry.controller)
         hold = jnp.arange(n) < config.latency_steps
         cmds = jax.tree.map(lambda old, new: jnp.where(
@@ -151,7 +151,8 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
         times = t + pdt * jnp.arange(n, dtype=carry.x.dtype)
         x, (X, thrust, vanes, mode, sstat) = jax.lax.scan(
             lambda xc, inp: substep(pl, xc, inp), carry.x, (cmds, times))
-        g = jax.vmap(lambda xk: mpc.keep_out(task.params, task.obstacles, xk))(X)
+        # the plant's clearance: its own geometry (parameters), the task's obstacles
+        g = jax.vmap(lambda xk: task_lib.keep_out(pl.params, task.obstacles, xk))(X)
         log = TickLog(X, thrust, vanes, mode, sstat, info.status, info.solver_status,
                       info.iterations, info.cost, info.contact, g)
         return Carry(x, cstate, command, key), log
@@ -162,9 +163,11 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
 @dataclasses.dataclass(frozen=True)
 class SimResult:
     """Host-side record (numpy). t [T] plant times [s]; X [T, 15]; thrust [T] [N];
-    vanes [T, 4]; mode [T]; energy [T] [J]; reference [T, 3] position [m] and
-    reference_velocity [T, 3]; tick arrays [M]: status, solver_status, iterations,
-    cost, solve_time [s] (wall, per tick); keep_out [T, 2K] (g <= 0 wanted);
+    vanes [T, 4]; mode [T] (ContactMode); step_status [T] (contact.StepStatus of each
+    plant step); energy [T] [J]; reference [T, 3] position [m] and reference_velocity
+    [T, 3]; tick arrays [M]: status, solver_status, iterations, cost, solve_time [s]
+    (wall, per tick), predicted_contact [M, N+1] (the plan's contact at each knot);
+    keep_out [T, 2K] (g <= 0 wanted, plant geometry);
     obstacles (K, 4) active spheres [cx, cy, cz, radius]; thrust_min [N]."""
 
     t: np.ndarray
@@ -172,6 +175,7 @@ class SimResult:
     thrust: np.ndarray
     vanes: np.ndarray
     mode: np.ndarray
+    step_status: np.ndarray
     energy: np.ndarray
     reference: np.ndarray
     reference_velocity: np.ndarray
@@ -180,6 +184,7 @@ class SimResult:
     iterations: np.ndarray
     cost: np.ndarray
     solve_time: np.ndarray
+    predicted_contact: np.ndarray
     keep_out: np.ndarray
     obstacles: np.ndarray
     thrust_min: float
@@ -191,7 +196,7 @@ class SimResult:
                                          for f in dataclasses.fields(self)})
         if summary_path is not None:
             with open(summary_path, "w") as fh:
-                json.dump(summary if summary is not None else summarize(self), fh,
+                json.dump(summary if summary is not None else metrics.summarize(self), fh,
                           indent=2)
 
     @staticmethod
@@ -203,7 +208,7 @@ class SimResult:
         return SimResult(**kwargs)
 
 
-def simulate(controller: mpc.Controller, task: mpc.Task, pl: Plant, x0, duration: float,
+def simulate(controller: mpc.Controller, task: task_lib.Task, pl: Plant, x0, duration: float,
              config: SimConfig = SimConfig(), seed: int = 0, progress=None,
              tick_fn=None) -> SimResult:
     """Run the closed loop for `duration` [s] from x0 (15,).
@@ -232,96 +237,26 @@ def simulate(controller: mpc.Controller, task: mpc.Task, pl: Plant, x0, duration
         if progress is not None:
             progress(i, ticks, log)
     stack = jax.tree.map(lambda *a: np.stack(a), *logs)
-    X = stack.X.reshape(-1, dynamics.NX)
+    X = stack.X.reshape(-1, state.NX)
     t = (np.arange(X.shape[0]) + 1) * config.plant_dt
     energy = np.asarray(jax.vmap(lambda x: dynamics.mechanical_energy(
-        pl.params, x[:dynamics.NQ], x[dynamics.NQ:]))(X))
-    ref = jax.vmap(lambda tt: mpc.reference_position(task.reference, tt))(jnp.asarray(t))
+        pl.params, *state.split(x)))(X))
+    ref = jax.vmap(lambda tt: task_lib.reference_position(task.reference, tt))(jnp.asarray(t))
     obs = np.concatenate([np.asarray(task.obstacles.center),
                           np.asarray(task.obstacles.radius)[:, None]], axis=1)
     obs = obs[np.asarray(task.obstacles.active) > 0]
     return SimResult(
         t=t, X=X, thrust=stack.thrust.reshape(-1), vanes=stack.vanes.reshape(-1, 4),
-        mode=stack.mode.reshape(-1), energy=energy, reference=np.asarray(ref[0]),
+        mode=stack.mode.reshape(-1), step_status=stack.step_status.reshape(-1),
+        energy=energy, reference=np.asarray(ref[0]),
         reference_velocity=np.asarray(ref[1]), status=stack.status,
         solver_status=stack.solver_status, iterations=stack.iterations, cost=stack.cost,
-        solve_time=np.asarray(times), keep_out=stack.keep_out.reshape(X.shape[0], -1),
+        solve_time=np.asarray(times), predicted_contact=stack.predicted_contact,
+        keep_out=stack.keep_out.reshape(X.shape[0], -1),
         obstacles=obs,
         thrust_min=float(pl.params.thrust_min), plant_dt=config.plant_dt,
         mpc_dt=controller.config.dt)
 
 
-# --------------------------------------------------------------------------------------
-# metrics
-# --------------------------------------------------------------------------------------
-def contact_phases(mode, plant_dt: float, min_flight: float = 0.05):
-    """Touchdown indices: a step in contact after at least `min_flight` s of flight."""
-    stance = np.asarray(mode) > 0
-    touchdowns, flight = [], 0
-    for i, s in enumerate(stance):
-        if s:
-            if flight * plant_dt >= min_flight and i > 0:
-                touchdowns.append(i)
-            flight = 0
-        else:
-            flight += 1
-    return np.asarray(touchdowns, int)
-
-
-def tilt(X):
-    """Angle [rad] between the body z axis and the world z axis, per row of X [T, 15]."""
-    q = np.asarray(X)[:, 3:7]
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    return np.asarray(jax.vmap(quat.tilt)(jnp.asarray(q)))
-
-
-def injected_effort(result: SimResult) -> float:
-    """The paper's effort integral |T(t) - T_min| dt [N s]."""
-    return float(np.sum(np.abs(result.thrust - result.thrust_min)) * result.plant_dt)
-
-
-def summarize(result: SimResult, min_flight: float = 0.05) -> dict:
-    """Scalar metrics of a run (JSON-ready)."""
-    X, t = result.X, result.t
-    half = t >= t[-1] / 2
-    err = X[:, :3] - result.reference
-    verr = X[:, 8:11] - result.reference_velocity
-    touchdowns = contact_phases(result.mode, result.plant_dt, min_flight)
-    stance = result.mode > 0
-    duration = float(t[-1])
-    effort = injected_effort(result)
-    counts = {mpc.ControlStatus(s).name: int(np.sum(result.status == s))
-              for s in np.unique(result.status)}
-    clearance = -np.max(result.keep_out, axis=1) if result.obstacles.size else None
-    return {
-        "duration_s": duration,
-        "hops": int(touchdowns.size),
-        "stance_fraction": float(np.mean(stance)),
-        "injected_effort_Ns": effort,
-        "mean_injected_thrust_N": effort / duration,
-        "mean_thrust_N": float(np.mean(result.thrust)),
-        "max_tilt_deg": float(np.degrees(np.max(tilt(X)))),
-        "horizontal_drift_m": float(np.max(np.linalg.norm(err[:, :2], axis=1))),
-        "position_rms_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
-        "steady_position_error_m": float(np.mean(np.linalg.norm(err[half], axis=1))),
-        "steady_velocity_rms_mps": float(np.sqrt(np.mean(np.sum(verr[half] ** 2, axis=1)))),
-        "steady_horizontal_velocity_rms_mps": float(
-            np.sqrt(np.mean(np.sum(verr[half, :2] ** 2, axis=1)))),
-        "energy_mean_J": float(np.mean(result.energy)),
-        "energy_std_J": float(np.std(result.energy)),
-        "min_clearance_m": None if clearance is None else float(np.min(clearance)),
-        "keep_out_violation_m": 0.0 if clearance is None else float(
-            max(0.0, -np.min(clearance))),
-        "controller_status": counts,
-        "iterations_mean": float(np.mean(result.iterations)),
-        "solve_time_median_ms": float(np.median(result.solve_time) * 1e3),
-        "solve_time_p99_ms": float(np.percentile(result.solve_time, 99) * 1e3),
-        # the first tick includes compilation
-        "real_time_factor": float(result.mpc_dt / np.mean(result.solve_time[1:]))
-        if result.solve_time.size > 1 else None,
-        "final_position_m": [float(v) for v in X[-1, :3]],
-    }
-
-
-__all__ = ["SimConfig", "Plant", "plant", "SimResult", "simulate", "make_tick",
-           "summarize", "contact_phases", "tilt", "injected_effort"]
+__all__ = ["SimConfig", "Plant", "plant", "Carry", "TickLog", "SimResult", "simulate",
+           "make_tick", "measure"]

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Terrain:
     """ground_height: scalar [m]; box_center (K, 3) [m]; box_half_size (K, 3) [m];
@@ -24,10 +25,6 @@ class Terrain:
     box_center: jnp.ndarray
     box_half_size: jnp.ndarray
     box_active: jnp.ndarray
-
-
-jax.tree_util.register_dataclass(
-    Terrain, data_fields=[f.name for f in dataclasses.fields(Terrain)], meta_fields=[])
 
 
 def flat(height: float = 0.0, max_boxes: int = 1) -> Terrain:

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dash_jax import actuation, attitude, dynamics, quat, sim
+from dash_jax import actuation, attitude, dynamics, metrics, quat, state
 from dash_jax.attitude import AttitudeGains
 
 
@@ -38,17 +38,34 @@ def test_recovers_from_30_degree_tilt_in_hover(params):
     upright = jnp.array([1.0, 0.0, 0.0, 0.0])
 
     def step(x, _):
-        q, _ = dynamics.split(x)
-        vanes = attitude.vane_angles(params, thrust, x[3:7], x[11:14], upright,
-                                     jnp.zeros(3), gains)
+        q, _ = state.split(x)
+        vanes = attitude.vane_angles(params, thrust, state.quaternion(x), state.body_rate(x),
+                                     upright, jnp.zeros(3), gains)
         w = actuation.thrust_wrench(params, thrust, vanes)
         tau = dynamics.generalized_force(params, q, w.force, w.moment)
         x = dynamics.free_step(params, x, tau, dt)
         return x, x
 
-    x0 = dynamics.make_state((0.0, 0.0, 2.0), quat.from_axis_angle(
+    x0 = state.make_state((0.0, 0.0, 2.0), quat.from_axis_angle(
         jnp.array([1.0, 1.0, 0.0]) / np.sqrt(2), np.radians(30)))
     _, X = jax.lax.scan(step, x0, None, length=int(1.5 / dt))
-    tilt = np.degrees(sim.tilt(np.asarray(X)))
+    tilt = np.degrees(metrics.tilt(np.asarray(X)))
     assert tilt[-1] < 1.0
     assert tilt.max() <= 30.0 + 1e-6
+
+
+def test_nan_measurement_gives_the_feedforward_vanes(params):
+    """A NaN orientation or rate must not reach the servos: the loop falls back on the
+    MPC's feedforward moment (or none)."""
+    thrust = float(params.total_mass * params.gravity)
+    upright = jnp.array([1.0, 0.0, 0.0, 0.0])
+    ff = jnp.array([0.01, -0.02, 0.0])
+    nan_q = jnp.array([jnp.nan, 0.0, 0.0, 0.0])
+    gains = attitude.AttitudeGains()
+    vanes = attitude.vane_angles(params, thrust, nan_q, jnp.zeros(3), upright, jnp.zeros(3),
+                                 gains, feedforward=ff)
+    expected = actuation.allocate(params, thrust, ff).vane_angles
+    np.testing.assert_allclose(vanes, expected, atol=1e-12)
+    vanes = attitude.vane_angles(params, thrust, upright, jnp.full(3, jnp.inf), upright,
+                                 jnp.zeros(3), gains)
+    np.testing.assert_allclose(vanes, 0.0, atol=1e-12)

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from dash_jax import contact, dynamics, mjx_model, quat, terrain
+from dash_jax import contact, dynamics, mjx_model, quat, state, terrain
 
 FD_RTOL = 1e-5
 FLAT = terrain.flat()
@@ -23,7 +23,7 @@ ROLLOUT = make_rollout(contact.ContactConfig())
 
 
 def energies(p, X):
-    return np.asarray(jax.vmap(lambda x: dynamics.mechanical_energy(p, x[:8], x[8:]))(X))
+    return np.asarray(jax.vmap(lambda x: dynamics.mechanical_energy(p, *state.split(x)))(X))
 
 
 # --------------------------------------------------------------------------------------
@@ -35,9 +35,9 @@ DT = 0.01
 def standing(params, leg=0.03, vz=-0.5, vx=0.0):
     """Upright robot, foot on the ground and at rest vertically (the leg compresses as
     fast as the body descends), body moving at vx."""
-    x = dynamics.make_state((0, 0, 0), leg=leg, velocity=(vx, 0.02, vz),
+    x = state.make_state((0, 0, 0), leg=leg, velocity=(vx, 0.02, vz),
                             angular_velocity=(0.1, -0.2, 0.05), leg_rate=-vz)
-    foot = dynamics.foot_position(params, x[:8])
+    foot = dynamics.foot_position(params, state.split(x)[0])
     return x.at[2].add(-foot[2])
 
 
@@ -136,7 +136,7 @@ def test_jacobians_finite_on_10000_random_states(params):
     vel = rng.normal(size=(n, 7)) * np.array([1, 1, 2, 2, 2, 2, 1])
     X = jnp.concatenate([jnp.zeros((n, 3)), quats, jnp.asarray(legs)[:, None],
                          jnp.asarray(vel)], axis=1)
-    feet = jax.vmap(lambda x: dynamics.foot_position(params, x[:8]))(X)
+    feet = jax.vmap(lambda x: dynamics.foot_position(params, state.split(x)[0]))(X)
     X = X.at[:, 2].set(-feet[:, 2] + jnp.asarray(rng.uniform(-0.01, 0.05, n)))
     U = jnp.asarray(np.column_stack([rng.normal(size=(n, 2)), rng.uniform(0, 60, n),
                                      rng.normal(size=(n, 3))]))
@@ -168,10 +168,10 @@ def test_dropped_robot_settles(params):
     # damping ratio ~0.1 instead of the tubing's 0.02 so the stance oscillation dies out
     # within the 5 s; what is tested is the contact (penetration, drift, equilibrium)
     p = dataclasses.replace(params, spring_damping=15.0)
-    x0 = dynamics.make_state((0, 0, dynamics.standing_height(p) + 0.05))
+    x0 = state.make_state((0, 0, dynamics.standing_height(p) + 0.05))
     dt, n = 1e-3, 5000
     X, info = ROLLOUT(p, x0, jnp.zeros((n, 6)), dt)
-    feet = np.asarray(jax.vmap(lambda x: dynamics.foot_position(p, x[:8]))(X))
+    feet = np.asarray(jax.vmap(lambda x: dynamics.foot_position(p, state.split(x)[0]))(X))
     assert feet[:, 2].min() > -1e-3  # penetration below 1 mm, always
     assert np.abs(np.asarray(X)[:, :2]).max() < 1e-9  # no horizontal drift
     assert np.all(np.asarray(info.mode)[-1000:] != contact.ContactMode.FLIGHT)
@@ -185,8 +185,8 @@ def test_sliding_foot_decelerates_at_mu_g(params):
     # a huge body inertia keeps the robot upright against the friction moment
     p = dataclasses.replace(params, body_inertia=params.body_inertia * 1e4)
     s_eq = float(p.body_mass * p.gravity / p.spring_stiffness + p.spring_rest)
-    x0 = dynamics.make_state((0, 0, 0), leg=s_eq, velocity=(1.0, 0, 0))
-    x0 = x0.at[2].set(-dynamics.foot_position(p, x0[:8])[2])
+    x0 = state.make_state((0, 0, 0), leg=s_eq, velocity=(1.0, 0, 0))
+    x0 = x0.at[2].set(-dynamics.foot_position(p, state.split(x0)[0])[2])
     dt, n = 1e-3, 100
     X, info = ROLLOUT(p, x0, jnp.zeros((n, 6)), dt)
     assert np.all(np.asarray(info.mode) == contact.ContactMode.SLIDE)
@@ -225,7 +225,7 @@ def test_passive_drop_loses_the_impact_map_energy(params):
     """Spring on, damping off: apex energy falls only by the touchdown and lift-off
     impacts, as the impact map predicts (within 2 %), bounce after bounce."""
     p = dataclasses.replace(params, spring_damping=0.0)
-    x0 = dynamics.make_state((0, 0, dynamics.standing_height(p) + 0.3))
+    x0 = state.make_state((0, 0, dynamics.standing_height(p) + 0.3))
     # semi-implicit Euler under gravity loses 1/2 m g^2 dt per second of flight
     # (E+ - E = -g^2 dt^2 / 2 per step, per unit mass): 0.1 ms keeps that drift below
     # 1 % of the impact losses
@@ -253,7 +253,7 @@ def test_drop_and_bounce_matches_mujoco_events(params):
     dt, n = 5e-4, 3000
     drop = 0.3
     h0 = float(dynamics.standing_height(params)) + drop
-    X, info = ROLLOUT(params, dynamics.make_state((0, 0, h0)), jnp.zeros((n, 6)), dt)
+    X, info = ROLLOUT(params, state.make_state((0, 0, h0)), jnp.zeros((n, 6)), dt)
     lam = np.asarray(info.normal_impulse)
     ours_td = (np.flatnonzero((lam[1:] > 0) & (lam[:-1] == 0)) + 1) * dt
     z = np.asarray(X[:, 2])
@@ -296,7 +296,7 @@ def test_bad_input_leaves_state_unchanged(params):
     # a quaternion slightly off the sphere is renormalised, not rejected
     xn, info = step(x.at[3].mul(1 + 1e-5), U0, 0.01)
     assert int(info.status) == contact.StepStatus.OK
-    np.testing.assert_allclose(jnp.linalg.norm(xn[3:7]), 1.0, atol=1e-12)
+    np.testing.assert_allclose(jnp.linalg.norm(state.quaternion(xn)), 1.0, atol=1e-12)
 
 
 def test_static_errors(params):
@@ -315,8 +315,8 @@ def test_platform_landing(params):
     """A box top is ground like any other: the foot lands on it and stays above it."""
     ter = terrain.with_boxes([((0.0, 0.0, 0.1), (0.3, 0.3, 0.1))])
     roll = jax.jit(lambda x0, U: contact.rollout(params, x0, U, 1e-3, ter))
-    x0 = dynamics.make_state((0, 0, dynamics.standing_height(params) + 0.4))
+    x0 = state.make_state((0, 0, dynamics.standing_height(params) + 0.4))
     X, info = roll(x0, jnp.zeros((800, 6)))
-    feet = np.asarray(jax.vmap(lambda x: dynamics.foot_position(params, x[:8]))(X))
+    feet = np.asarray(jax.vmap(lambda x: dynamics.foot_position(params, state.split(x)[0]))(X))
     assert feet[:, 2].min() > 0.2 - 1e-3
     assert np.any(np.asarray(info.mode) != contact.ContactMode.FLIGHT)

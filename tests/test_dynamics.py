@@ -4,12 +4,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dash_jax import dynamics, quat
+from dash_jax import dynamics, quat, state
 
 
 def qdot(q, v):
     """Configuration rate: p_dot, 0.5 quat * (0, w), s_dot."""
-    dquat = 0.5 * quat.multiply(q[3:7], jnp.concatenate([jnp.zeros(1), v[3:6]]))
+    dquat = 0.5 * quat.multiply(q[state.Q_QUATERNION],
+                                jnp.concatenate([jnp.zeros(1), v[state.V_ANGULAR]]))
     return jnp.concatenate([v[:3], dquat, v[6:]])
 
 
@@ -39,7 +40,7 @@ def test_energy_conserved_in_free_flight_without_damping(params):
     p = dataclasses.replace(params, spring_damping=0.0, spring_rest=0.06)
 
     def f(x):
-        q, v = dynamics.split(x)
+        q, v = state.split(x)
         return jnp.concatenate([qdot(q, v), dynamics.forward_dynamics(p, q, v, jnp.zeros(7))])
 
     def rk4(x, _):
@@ -49,17 +50,17 @@ def test_energy_conserved_in_free_flight_without_damping(params):
         k3 = f(x + 0.5 * h * k2)
         k4 = f(x + h * k3)
         x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        x = x.at[3:7].set(quat.normalize(x[3:7]))
-        q, v = dynamics.split(x)
+        x = state.normalized(x)
+        q, v = state.split(x)
         return x, dynamics.mechanical_energy(p, q, v)
 
-    x0 = dynamics.make_state((0, 0, 2), quat.from_axis_angle([1, 1, 0], 0.4), 0.03,
+    x0 = state.make_state((0, 0, 2), quat.from_axis_angle([1, 1, 0], 0.4), 0.03,
                              (0.5, 0, 2.0), (1.0, -2.0, 3.0), 0.5)
     _, E = jax.jit(lambda x: jax.lax.scan(rk4, x, None, length=2000))(x0)
     assert float(jnp.max(E) - jnp.min(E)) < 1e-8
     # with damping the energy only decreases
     p_damped = dataclasses.replace(p, spring_damping=5.0)
-    q, v = dynamics.split(x0)
+    q, v = state.split(x0)
     vdot = dynamics.forward_dynamics(p_damped, q, v, jnp.zeros(7))
     _, dE = jax.jvp(lambda q, v: dynamics.mechanical_energy(p_damped, q, v), (q, v),
                     (qdot(q, v), vdot))
@@ -83,7 +84,7 @@ def test_impact_map_vertical_touchdown(params):
     Analytic: body velocity unchanged, foot velocity zero, energy loss 1/2 m_leg vz^2.
     """
     vz = -2.4
-    q = dynamics.make_state((0, 0, 1.0), leg=0.0, velocity=(0, 0, vz))[:8]
+    q = state.split(state.make_state((0, 0, 1.0), leg=0.0, velocity=(0, 0, vz)))[0]
     v = jnp.array([0, 0, vz, 0, 0, 0, 0.0])
     J = dynamics.foot_jacobian(params, q)
     out = dynamics.impact_map(params, q, v, J)
@@ -114,16 +115,16 @@ def test_state_difference_retract(params):
     q0, v0 = random_state(rng, params)
     x0 = jnp.concatenate([q0, v0])
     d = jnp.asarray(rng.normal(size=14) * 0.3)
-    x1 = dynamics.state_retract(x0, d)
-    np.testing.assert_allclose(dynamics.state_difference(x1, x0), d, atol=1e-12)
+    x1 = state.retract(x0, d)
+    np.testing.assert_allclose(state.difference(x1, x0), d, atol=1e-12)
 
 
 def test_integrate_configuration_matches_rotation_rate(params):
-    q = dynamics.make_state()[:8]
+    q = state.split(state.make_state())[0]
     v = jnp.array([1.0, 0, 0, 0, 0, 2.0, 0.1])
     q1 = dynamics.integrate_configuration(q, v, 0.1)
     np.testing.assert_allclose(q1[0], 0.1)
-    np.testing.assert_allclose(quat.log(q1[3:7]), [0, 0, 0.2], atol=1e-14)
+    np.testing.assert_allclose(quat.log(q1[state.Q_QUATERNION]), [0, 0, 0.2], atol=1e-14)
     np.testing.assert_allclose(q1[7], 0.01)
 
 

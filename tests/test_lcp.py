@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dash_jax import contact, dynamics, lcp, terrain
+from dash_jax import contact, dynamics, lcp, state, terrain
 
 RESIDUAL_TOL = 1e-10
 PGS_TOL = 1e-6
@@ -54,12 +54,12 @@ def random_contact_problem(params, rng, dt=0.01):
 
     qt = quat.from_axis_angle(jnp.asarray(axis), rng.uniform(0, 0.4))
     leg = rng.uniform(0, float(params.leg_travel))
-    x = dynamics.make_state((0, 0, 0), qt, leg, rng.normal(size=3) * [1, 1, 2],
+    x = state.make_state((0, 0, 0), qt, leg, rng.normal(size=3) * [1, 1, 2],
                             rng.normal(size=3), rng.normal())
-    foot = dynamics.foot_position(params, x[:8])
+    foot = dynamics.foot_position(params, state.split(x)[0])
     x = x.at[2].add(-foot[2] + rng.uniform(-0.005, 0.02))
     u = jnp.asarray(np.concatenate([[0, 0, rng.uniform(0, 50)], rng.normal(size=3)]))
-    q, v = dynamics.split(x)
+    q, v = state.split(x)
     if dt not in _BUILD:
         _BUILD[dt] = jax.jit(lambda p, q, v, u: contact.build_lcp(p, q, v, u, dt,
                                                                    terrain.flat(), CFG))

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from dash_jax import dynamics, mpc, scenarios, sim
+from dash_jax import metrics, mpc, scenarios, sim, state
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def runs(params, loop):
         sc = scenarios.SCENARIOS[name](params, duration=duration)
         res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration, config,
                            tick_fn=tick)
-        out[name] = (sc, res, sim.summarize(res))
+        out[name] = (sc, res, metrics.summarize(res))
     return out
 
 
@@ -71,12 +71,12 @@ def test_push_noise_and_latency_are_survived(params, loop):
     sc = scenarios.hover(params, duration=5.0)
     z = scenarios.CRUISE_HEIGHT
     pl = sim.plant(params, sc.plant.terrain, [(1.0, (0.5, 0.0, 0.0))])
-    res = sim.simulate(controller, sc.task, pl, dynamics.make_state((0.0, 0.0, z)),
+    res = sim.simulate(controller, sc.task, pl, state.make_state((0.0, 0.0, z)),
                        5.0, config, tick_fn=tick)
-    s = sim.summarize(res)
+    s = metrics.summarize(res)
     pushed = res.t > 1.0
-    assert np.max(res.X[pushed, 8]) > 0.4  # the push happened
-    assert np.linalg.norm(res.X[-1, :3] - [0.0, 0.0, z]) < 0.05
+    assert np.max(state.velocity(res.X[pushed])[:, 0]) > 0.4  # the push happened
+    assert np.linalg.norm(state.position(res.X[-1]) - [0.0, 0.0, z]) < 0.05
     assert s["max_tilt_deg"] < 20.0
     assert np.all(np.isfinite(res.thrust))
 
@@ -86,17 +86,24 @@ def test_result_files_round_trip(runs, tmp_path):
     res.save(str(tmp_path / "hop.npz"), str(tmp_path / "hop.json"))
     back = sim.SimResult.load(str(tmp_path / "hop.npz"))
     np.testing.assert_array_equal(back.X, res.X)
-    assert sim.summarize(back)["hops"] == s["hops"]
+    assert metrics.summarize(back)["hops"] == s["hops"]
     assert (tmp_path / "hop.json").read_text().count("injected_effort_Ns") == 1
 
 
-def test_metrics_on_known_traces():
-    mode = np.r_[np.zeros(20), np.ones(5), np.zeros(20), np.ones(5), np.zeros(3), np.ones(2)]
-    td = sim.contact_phases(mode, 0.005, min_flight=0.05)
-    assert td.tolist() == [20, 45]  # the last contact follows only 15 ms of flight
-    X = np.zeros((1, 15))
-    X[0, 3:7] = [np.cos(0.2), np.sin(0.2), 0.0, 0.0]
-    np.testing.assert_allclose(sim.tilt(X), [0.4])
+def test_plant_failure_reaches_the_summary(params, loop):
+    """A NaN pushed into the plant's state makes its steps fail (BAD_INPUT); the result
+    keeps each step's status, the summary counts them, and the controller answers the
+    NaN measurement with its fallback, never a NaN command."""
+    controller, config, tick = loop
+    sc = scenarios.hover(params, duration=0.6)
+    pl = sim.plant(params, sc.plant.terrain, [(0.3, (np.nan, 0.0, 0.0))])
+    res = sim.simulate(controller, sc.task, pl, sc.x0, sc.duration, config, tick_fn=tick)
+    s = metrics.summarize(res)
+    assert res.step_status.shape == res.mode.shape
+    assert s["plant_failures"] > 0 and "BAD_INPUT" in s["plant_step_status"]
+    assert np.all(res.step_status[res.t < 0.3] == 0)
+    assert s["controller_status"].get("BAD_STATE", 0) > 0
+    assert np.all(np.isfinite(res.thrust)) and np.all(np.isfinite(res.vanes))
 
 
 def test_bad_plant_step_rejected():
@@ -111,7 +118,7 @@ def test_traverse_hops_flies_over_and_hops_again(params, loop):
     sc = scenarios.traverse(params, duration=11.0)
     res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration, config,
                        tick_fn=tick)
-    s = sim.summarize(res)
+    s = metrics.summarize(res)
     s.update(scenarios.phases_around(res, sc))
     checks = scenarios.check("traverse", s)
     assert all(ok for _, ok in checks.values()), checks

@@ -1,0 +1,134 @@
+"""Metrics of a closed-loop run, computed from its traces alone (no simulator needed).
+
+- hops: touchdowns after a flight phase of at least `min_flight` s (`contact_phases`);
+- tilt: the angle between the body z axis and the world z axis;
+- the paper's injected control effort, int |T(t) - T_min| dt (Sec. VI-A);
+- `passage`: hops before and after an obstacle, flight time above it;
+- `summarize`: every scalar metric of a run as a JSON-ready dict.
+
+Each function takes numpy arrays (a trace X [T, 15], a contact mode [T], ...) or a
+record with the fields of `sim.SimResult`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dash_jax import quat, state
+from dash_jax.contact import StepStatus
+from dash_jax.mpc import ControlStatus
+
+MIN_FLIGHT = 0.05  # [s] flight shorter than this does not make the next contact a hop
+
+
+def contact_phases(mode, plant_dt: float, min_flight: float = MIN_FLIGHT):
+    """Touchdown indices of a contact-mode trace [T]: a step in contact after at least
+    `min_flight` s of flight."""
+    stance = np.asarray(mode) > 0
+    touchdowns, flight = [], 0
+    for i, s in enumerate(stance):
+        if s:
+            if flight * plant_dt >= min_flight and i > 0:
+                touchdowns.append(i)
+            flight = 0
+        else:
+            flight += 1
+    return np.asarray(touchdowns, int)
+
+
+def tilt(X):
+    """Angle [rad] between the body z axis and the world z axis, per row of X [T, 15]."""
+    q = state.quaternion(np.asarray(X))
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return np.asarray(jax.vmap(quat.tilt)(jnp.asarray(q)))
+
+
+def injected_effort(thrust, thrust_min: float, plant_dt: float) -> float:
+    """The paper's effort integral int |T(t) - T_min| dt [N s] of a thrust trace [T] [N]."""
+    return float(np.sum(np.abs(np.asarray(thrust) - thrust_min)) * plant_dt)
+
+
+def cumulative_effort(thrust, thrust_min: float, plant_dt: float):
+    """int_0^t |T - T_min| dt [N s] along a thrust trace [T]; its end is
+    `injected_effort`."""
+    return np.cumsum(np.abs(np.asarray(thrust) - thrust_min)) * plant_dt
+
+
+def passage(X, mode, plant_dt: float, ground, min_flight: float = MIN_FLIGHT):
+    """Obstacle metrics of a plant trace X [T, 15], mode [T] over the first box of
+    `ground` (a `terrain.Terrain`): touchdowns before the base first comes over the box
+    (its footprint) and after it last leaves it, time in flight above the box, and plant
+    steps in contact while above it. A run that never gets over the box has no hops
+    after it."""
+    touchdowns = contact_phases(mode, plant_dt, min_flight)
+    box_c = np.asarray(ground.box_center)[0]
+    box_h = np.asarray(ground.box_half_size)[0]
+    horizontal = state.position(np.asarray(X))[:, :2]
+    over = np.all(np.abs(horizontal - box_c[:2]) < box_h[:2], axis=1)
+    idx = np.flatnonzero(over)
+    first, last = (idx[0], idx[-1]) if idx.size else (X.shape[0], X.shape[0])
+    mode = np.asarray(mode)
+    return {"hops_before": int(np.sum(touchdowns < first)),
+            "hops_after": int(np.sum(touchdowns > last)),
+            "flight_over_obstacle_s": float(np.sum(over & (mode == 0)) * plant_dt),
+            "contacts_over_obstacle": int(np.sum(over & (mode > 0)))}
+
+
+def status_counts(status, names) -> dict:
+    """{name: count} of an integer status trace, names an IntEnum."""
+    status = np.asarray(status)
+    return {names(s).name: int(np.sum(status == s)) for s in np.unique(status)}
+
+
+def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
+    """Scalar metrics of a run (a `sim.SimResult`), JSON-ready.
+
+    Tracking errors are over the whole run and over its second half (the steady part);
+    the keep-out clearance is the plant's, measured with the plant's parameters."""
+    X, t = result.X, result.t
+    half = t >= t[-1] / 2
+    err = state.position(X) - result.reference
+    verr = state.velocity(X) - result.reference_velocity
+    touchdowns = contact_phases(result.mode, result.plant_dt, min_flight)
+    stance = result.mode > 0
+    duration = float(t[-1])
+    effort = injected_effort(result.thrust, result.thrust_min, result.plant_dt)
+    clearance = -np.max(result.keep_out, axis=1) if result.obstacles.size else None
+    solve_time = np.asarray(result.solve_time)
+    return {
+        "duration_s": duration,
+        "hops": int(touchdowns.size),
+        "hops_per_s": touchdowns.size / duration,
+        "stance_fraction": float(np.mean(stance)),
+        "injected_effort_Ns": effort,
+        "mean_injected_thrust_N": effort / duration,
+        "mean_thrust_N": float(np.mean(result.thrust)),
+        "max_tilt_deg": float(np.degrees(np.max(tilt(X)))),
+        "horizontal_drift_m": float(np.max(np.linalg.norm(err[:, :2], axis=1))),
+        "position_rms_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
+        "steady_position_error_m": float(np.mean(np.linalg.norm(err[half], axis=1))),
+        "steady_velocity_rms_mps": float(np.sqrt(np.mean(np.sum(verr[half] ** 2, axis=1)))),
+        "steady_horizontal_velocity_rms_mps": float(
+            np.sqrt(np.mean(np.sum(verr[half, :2] ** 2, axis=1)))),
+        "energy_mean_J": float(np.mean(result.energy)),
+        "energy_std_J": float(np.std(result.energy)),
+        "min_clearance_m": None if clearance is None else float(np.min(clearance)),
+        "keep_out_violation_m": 0.0 if clearance is None else float(
+            max(0.0, -np.min(clearance))),
+        "controller_status": status_counts(result.status, ControlStatus),
+        "plant_step_status": status_counts(result.step_status, StepStatus),
+        "plant_failures": int(np.sum(np.asarray(result.step_status) != StepStatus.OK)),
+        "iterations_mean": float(np.mean(result.iterations)),
+        "solve_time_median_ms": float(np.median(solve_time) * 1e3),
+        "solve_time_p99_ms": float(np.percentile(solve_time, 99) * 1e3),
+        # the first tick includes compilation
+        "real_time_factor": float(result.mpc_dt / np.mean(solve_time[1:]))
+        if solve_time.size > 1 else None,
+        "final_position_m": [float(v) for v in state.position(X[-1])],
+    }
+
+
+__all__ = ["MIN_FLIGHT", "contact_phases", "tilt", "injected_effort", "cumulative_effort",
+           "passage", "status_counts", "summarize"]

@@ -1,0 +1,288 @@
+"""What the CI-MPC is asked to do: weights, references, keep-out obstacles (paper, Sec. V-B).
+
+A `Task` is everything the controller is given besides the measured state, all of it
+traced (changing a value does not recompile):
+
+- `Weights`: the diagonal Q_x on the tangent-space tracking error, Q_E on the energy
+  error, R on the injected control u - u_idle, and per-entry terminal factors;
+- `Reference`: a piecewise-linear position path with a yaw and an energy target E_ref
+  (`position_hold`, `velocity_command`, `waypoints`; `rest_energy` and `hop_energy` give
+  the energy targets of hovering and hopping);
+- `Obstacles`: spherical keep-out zones ||p_frame(x) - c_j|| >= alpha_j on the body
+  origin and the foot (`keep_out`), in a static number of slots;
+- the terrain the model sees, and the physical parameters.
+
+`Task.validate()` checks every field outside jit, with a ValueError naming it; `finite`
+is the traced check the controller runs on every tick.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dash_jax import actuation, dynamics, state
+from dash_jax.params import DashParams
+from dash_jax.terrain import Terrain
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Weights:
+    """Cost weights (traced: changing them does not recompile).
+
+    state (14,): diagonal of Q_x on the tangent error [dp (3) m, d_theta (3) rad body,
+    ds m, dv (3) m/s, d_omega (3) rad/s body, ds_dot m/s] (`state.tangent` builds it by
+    name); energy: Q_E [1/J^2]; control (5,): diagonal of R on u - u_idle [N, rad];
+    terminal (15,): factors on the diagonal of Q_x (14 entries) and on Q_E (last entry)
+    at knot N (`terminal_factors` builds it by name).
+    """
+
+    state: jnp.ndarray
+    energy: jnp.ndarray
+    control: jnp.ndarray
+    terminal: jnp.ndarray
+
+    @staticmethod
+    def default() -> Weights:
+        """The one set used by every scenario (hop, hover, fly, traverse).
+
+        Position, attitude and horizontal velocity are tracked; vertical velocity is
+        not, so hopping (which needs it) costs only what its height error and energy
+        error cost. Injected thrust is penalised (R on T_p - T_min), so passive hopping
+        wins over hovering where contact is usable, while the energy target holds
+        height in flight.
+
+        Roll and pitch weigh as much as 2.6 cm of position per degree (400 / rad^2), and
+        at the end of the horizon five times more than the rest (terminal 50 against
+        10). The terminal knot stands in for the cost beyond the 0.6 s horizon: the leg
+        is rigid in the body, so every touchdown turns forward speed into body pitch
+        rate (about v / 0.93 m, `notebooks/forward_hopping_pitch.ipynb`), which the
+        vanes must undo in the next flight with only 0.026 N m of moment per newton of
+        thrust. A plan that ends tilted or turning leaves a foot placement no later plan
+        can recover from; without these weights hopping at 0.3 m/s pitches over within
+        a few hops (`benchmarks/gait_sweep.py` sweeps them in closed loop).
+        """
+        q_x = state.tangent(position=60.0, rotation=(400.0, 400.0, 2.0),
+                            velocity=(8.0, 8.0, 0.0), body_rate=(10.0, 10.0, 0.2))
+        terminal = terminal_factors(10.0, rotation=(50.0, 50.0, 10.0),
+                                    body_rate=(50.0, 50.0, 10.0))
+        return Weights(q_x, np.asarray(3.0), np.array([0.02, 1.0, 1.0, 1.0, 1.0]), terminal)
+
+
+def terminal_factors(base: float = 10.0, energy: float | None = None, **parts):
+    """(15,) terminal factors: `base` on every tangent entry and on the energy term
+    (unless `energy` is given), with the named parts (`state.TANGENT_PARTS`, each a
+    scalar or 3-vector) overridden."""
+    unknown = set(parts) - set(state.TANGENT_PARTS)
+    if unknown:
+        raise ValueError(f"terminal_factors: unknown parts {sorted(unknown)}; "
+                         f"expected some of {state.TANGENT_PARTS}")
+    d = state.tangent(**{name: parts.get(name, base) for name in state.TANGENT_PARTS})
+    return np.append(d, base if energy is None else energy)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """A piecewise-linear position path and an energy target.
+
+    times (W,) [s] increasing; positions (W, 3) [m, world]; yaw scalar [rad];
+    energy: E_ref [J] (`dynamics.mechanical_energy` convention). Before the first and
+    after the last waypoint the position is held.
+    """
+
+    times: jnp.ndarray
+    positions: jnp.ndarray
+    yaw: jnp.ndarray
+    energy: jnp.ndarray
+
+
+def position_hold(position, energy, yaw=0.0, waypoints: int = 2) -> Reference:
+    """Hold `position` (3,) [m]; `waypoints` fixes the static path length W."""
+    p = np.asarray(position, float)
+    return Reference(np.arange(waypoints, dtype=float) * 1e3, np.tile(p, (waypoints, 1)),
+                     np.asarray(yaw, float), np.asarray(energy, float))
+
+
+def velocity_command(start, velocity, duration, energy, yaw=0.0, t0=0.0) -> Reference:
+    """Move from `start` (3,) at `velocity` (3,) [m/s] for `duration` [s] from t0, then hold."""
+    p0 = np.asarray(start, float)
+    p1 = p0 + np.asarray(velocity, float) * duration
+    return Reference(np.array([t0, t0 + duration]), np.stack([p0, p1]),
+                     np.asarray(yaw, float), np.asarray(energy, float))
+
+
+def waypoints(times, positions, energy, yaw=0.0) -> Reference:
+    """A path through `positions` (W, 3) [m] at `times` (W,) [s], W >= 2, increasing."""
+    times = np.asarray(times, float)
+    positions = np.asarray(positions, float)
+    if times.ndim != 1 or positions.shape != (times.size, 3) or times.size < 2:
+        raise ValueError(f"waypoints: need times (W,) and positions (W, 3) with W >= 2, "
+                         f"got {times.shape} and {positions.shape}")
+    if np.any(np.diff(times) <= 0):
+        raise ValueError(f"waypoint times must increase, got {times.tolist()}")
+    return Reference(times, positions, np.asarray(yaw, float), np.asarray(energy, float))
+
+
+def reference_position(reference: Reference, t):
+    """Reference position (3,) and velocity (3,) at time t [s] (piecewise linear)."""
+    times, pos = jnp.asarray(reference.times), jnp.asarray(reference.positions)
+    t = jnp.clip(t, times[0], times[-1])
+    i = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, times.shape[0] - 2)
+    span = times[i + 1] - times[i]
+    w = (t - times[i]) / span
+    p = pos[i] + w * (pos[i + 1] - pos[i])
+    slope = (pos[i + 1] - pos[i]) / span
+    inside = (t > times[0]) & (t < times[-1])
+    return p, jnp.where(inside, slope, 0.0)
+
+
+def reference_states(reference: Reference, t, horizon: int, dt: float, dtype=float):
+    """X_ref [N+1, 15]: positions and velocities along the path at t + k dt, upright
+    with the reference yaw, leg on its stop, no rotation."""
+    ts = t + dt * jnp.arange(horizon + 1, dtype=dtype)
+    p, v = jax.vmap(lambda tk: reference_position(reference, tk))(ts)
+    yaw = jnp.asarray(reference.yaw, dtype)
+    qy = jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
+    return jax.vmap(lambda pk, vk: state.make_state(pk, qy, 0.0, vk, dtype=dtype))(p, v)
+
+
+def rest_energy(params: DashParams, height, speed=0.0):
+    """E [J] of the upright robot with its leg on the extension stop, its base at
+    `height` [m] and moving at `speed` [m/s]: the energy target of hover and flight."""
+    q, v = state.split(state.make_state((0.0, 0.0, height)))
+    return dynamics.mechanical_energy(params, q, v) + 0.5 * params.total_mass * speed**2
+
+
+def hop_energy(params: DashParams, apex: float, ground: float = 0.0):
+    """E [J] of a vertical hop whose base apex is `apex` [m] above the standing height
+    (foot on the ground at `ground`, leg on its stop): the energy target of hopping."""
+    return rest_energy(params, ground + dynamics.standing_height(params) + apex)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Obstacles:
+    """Spherical keep-out zones: center (K, 3) [m, world], radius (K,) [m] (alpha),
+    active (K,) 1.0 / 0.0. K is static."""
+
+    center: jnp.ndarray
+    radius: jnp.ndarray
+    active: jnp.ndarray
+
+
+def obstacles(spheres=(), slots: int = 2) -> Obstacles:
+    """Obstacles from [(center (3,), radius), ...] in `slots` static slots."""
+    if len(spheres) > slots:
+        raise ValueError(f"{len(spheres)} obstacles do not fit in {slots} slots")
+    center = np.zeros((slots, 3))
+    radius = np.ones(slots)
+    active = np.zeros(slots)
+    for i, (c, r) in enumerate(spheres):
+        c = np.asarray(c, float)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"obstacle {i}: centre must be 3 finite numbers, got {c!r}")
+        if not (np.isfinite(r) and r > 0):
+            raise ValueError(f"obstacle {i}: radius must be positive, got {r!r}")
+        center[i] = c
+        radius[i] = float(r)
+        active[i] = 1.0
+    return Obstacles(center, radius, active)
+
+
+KEEP_OUT_FRAMES = ("body origin", "foot")
+
+
+def keep_out(params: DashParams, obstacles: Obstacles, x):
+    """g (2K,) <= 0 wanted: alpha_j - ||p - c_j|| for the body origin (first K) and the
+    foot (last K) (-1 for inactive slots). Smooth at the centre."""
+    q, _ = state.split(x)
+    frames = jnp.stack([state.position(x), dynamics.foot_position(params, q)])  # (2, 3)
+    d = frames[:, None, :] - obstacles.center[None]  # (2, K, 3)
+    dist = jnp.sqrt(jnp.sum(d**2, axis=-1) + 1e-12)
+    g = obstacles.radius[None] - dist
+    return jnp.where(obstacles.active[None] > 0, g, -1.0).reshape(-1)
+
+
+def _all_finite(tree):
+    leaves = [jnp.all(jnp.isfinite(jnp.asarray(a))) for a in jax.tree_util.tree_leaves(tree)]
+    return jnp.all(jnp.stack(leaves))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """Everything the MPC is given besides the state (traced): reference, obstacles,
+    terrain the model sees, weights and physical parameters."""
+
+    reference: Reference
+    obstacles: Obstacles
+    terrain: Terrain
+    weights: Weights
+    params: DashParams
+
+    def validate(self) -> Task:
+        """Check every field's shape and range outside jit; ValueError names the field.
+        Returns self."""
+        self.params.validate()
+        ref = self.reference
+        if np.ndim(ref.times) != 1 or np.shape(ref.positions) != (np.size(ref.times), 3):
+            raise ValueError(f"Reference: times (W,) and positions (W, 3) expected, got "
+                             f"{np.shape(ref.times)} and {np.shape(ref.positions)}")
+        if not _finite_host(ref):
+            raise ValueError("Reference: every entry must be finite")
+        w = self.weights
+        shapes = {"state": (state.NDX,), "energy": (), "control": (actuation.NU,),
+                  "terminal": (state.NDX + 1,)}
+        for name, shape in shapes.items():
+            value = np.asarray(getattr(w, name))
+            if value.shape != shape:
+                raise ValueError(f"Weights.{name}: shape {shape} expected, got {value.shape}")
+            if not np.all(np.isfinite(value)) or np.any(value < 0):
+                raise ValueError(f"Weights.{name} must be finite and non-negative, got "
+                                 f"{value.tolist()}")
+        obs = self.obstacles
+        k = np.shape(obs.radius)
+        if len(k) != 1 or np.shape(obs.center) != (k[0], 3) or np.shape(obs.active) != k:
+            raise ValueError(f"Obstacles: center (K, 3), radius (K,), active (K,) expected, "
+                             f"got {np.shape(obs.center)}, {k}, {np.shape(obs.active)}")
+        if not _finite_host(obs):
+            raise ValueError(f"Obstacles: every entry must be finite, got centres "
+                             f"{np.asarray(obs.center).tolist()} and radii "
+                             f"{np.asarray(obs.radius).tolist()}")
+        active = np.asarray(obs.active) > 0
+        if np.any(np.asarray(obs.radius)[active] <= 0):
+            raise ValueError(f"Obstacles.radius must be positive where active, got "
+                             f"{np.asarray(obs.radius).tolist()}")
+        if not _finite_host(self.terrain):
+            raise ValueError("Terrain: every entry must be finite")
+        return self
+
+
+def _finite_host(tree) -> bool:
+    return all(np.all(np.isfinite(np.asarray(a, float))) for a in jax.tree_util.tree_leaves(tree))
+
+
+def reference_finite(task: Task):
+    """Traced: every entry of the reference is finite."""
+    return _all_finite(task.reference)
+
+
+def obstacles_finite(task: Task):
+    """Traced: every entry of the obstacle data is finite."""
+    return _all_finite(task.obstacles)
+
+
+def model_finite(task: Task):
+    """Traced: the weights, terrain and parameters are finite."""
+    return _all_finite((task.weights, task.terrain, task.params))
+
+
+__all__ = ["Weights", "terminal_factors", "Reference", "position_hold", "velocity_command",
+           "waypoints", "reference_position", "reference_states", "rest_energy",
+           "hop_energy", "Obstacles", "obstacles", "KEEP_OUT_FRAMES", "keep_out", "Task",
+           "reference_finite", "obstacles_finite", "model_finite"]

@@ -1,0 +1,93 @@
+"""Metrics from traces alone: hops, tilt, effort, passage, summaries."""
+
+import numpy as np
+
+from dash_jax import metrics, quat, state, terrain
+from dash_jax.contact import StepStatus
+from dash_jax.mpc import ControlStatus
+
+
+def test_hops_count_touchdowns_after_long_enough_flight():
+    mode = np.r_[np.zeros(20), np.ones(5), np.zeros(20), np.ones(5), np.zeros(3), np.ones(2)]
+    td = metrics.contact_phases(mode, 0.005, min_flight=0.05)
+    assert td.tolist() == [20, 45]  # the last contact follows only 15 ms of flight
+
+
+def test_tilt_of_known_rotations():
+    X = np.zeros((3, state.NX))
+    X[:, state.QUATERNION] = [[1, 0, 0, 0], [np.cos(0.2), np.sin(0.2), 0, 0],
+                              [np.cos(0.5), 0, 0, np.sin(0.5)]]  # yaw is no tilt
+    np.testing.assert_allclose(metrics.tilt(X), [0.0, 0.4, 0.0], atol=1e-12)
+    q = np.asarray(quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), np.pi))
+    X[0, state.QUATERNION] = q  # upside down
+    assert abs(metrics.tilt(X)[0] - np.pi) < 1e-6
+
+
+def test_effort_integral():
+    thrust = np.r_[np.full(100, 5.0), np.full(100, 2.0)]
+    assert metrics.injected_effort(thrust, 2.0, 0.01) == 3.0  # 3 N for 1 s
+    np.testing.assert_allclose(metrics.cumulative_effort(thrust, 2.0, 0.01)[-1], 3.0)
+
+
+def _trace(xs, modes):
+    X = np.zeros((len(xs), state.NX))
+    X[:, 0] = xs
+    X[:, state.QUATERNION] = [1, 0, 0, 0]
+    return X, np.asarray(modes)
+
+
+def test_passage_counts_hops_around_the_box_and_flight_over_it():
+    ground = terrain.with_boxes([((1.0, 0.0, 0.025), (0.2, 1.0, 0.025))])
+    # hop (11 steps flight, 1 contact) every 12 steps, flying from x = 0.7 to 1.3
+    xs = np.linspace(0.0, 2.0, 240)
+    modes = (np.arange(240) % 12 == 11).astype(int)
+    over = np.abs(xs - 1.0) < 0.2
+    modes[(xs > 0.7) & (xs < 1.3)] = 0
+    X, mode = _trace(xs, modes)
+    p = metrics.passage(X, mode, 0.01, ground)
+    td = metrics.contact_phases(mode, 0.01)
+    assert p["hops_before"] == int(np.sum(xs[td] < 0.8))
+    assert p["hops_after"] == int(np.sum(xs[td] > 1.2))
+    assert p["contacts_over_obstacle"] == 0
+    assert abs(p["flight_over_obstacle_s"] - over.sum() * 0.01) < 1e-12
+    # a run that stops before the box has no hops after it
+    p = metrics.passage(X[:60], mode[:60], 0.01, ground)
+    assert p["hops_after"] == 0 and p["flight_over_obstacle_s"] == 0.0
+
+
+class _Result:
+    """A record with the fields of sim.SimResult."""
+
+    def __init__(self, T=400, ticks=60):
+        self.t = (np.arange(T) + 1) * 0.005
+        self.X = np.zeros((T, state.NX))
+        self.X[:, state.QUATERNION] = [1, 0, 0, 0]
+        self.X[:, 2] = 1.0
+        self.thrust = np.full(T, 3.0)
+        self.thrust_min = 1.0
+        self.plant_dt, self.mpc_dt = 0.005, 0.03
+        self.mode = np.zeros(T, int)
+        self.step_status = np.zeros(T, int)
+        self.energy = np.ones(T)
+        self.reference = self.X[:, :3].copy()
+        self.reference_velocity = np.zeros((T, 3))
+        self.status = np.zeros(ticks, int)
+        self.iterations = np.full(ticks, 6)
+        self.solve_time = np.full(ticks, 0.01)
+        self.keep_out = -np.ones((T, 2))
+        self.obstacles = np.array([[5.0, 0, 0, 1.0]])
+
+
+def test_summary_reports_plant_failures_and_controller_status():
+    r = _Result()
+    r.step_status[100:103] = StepStatus.LCP_FAILED
+    r.step_status[200] = StepStatus.BAD_INPUT
+    r.status[5] = ControlStatus.BAD_STATE
+    r.keep_out[50, 1] = 0.01  # 1 cm inside a sphere
+    s = metrics.summarize(r)
+    assert s["plant_failures"] == 4
+    assert s["plant_step_status"] == {"OK": 396, "BAD_INPUT": 1, "LCP_FAILED": 3}
+    assert s["controller_status"] == {"OK": 59, "BAD_STATE": 1}
+    assert abs(s["keep_out_violation_m"] - 0.01) < 1e-12
+    assert abs(s["injected_effort_Ns"] - 2.0 * 2.0) < 1e-9  # 2 N over 2 s
+    assert s["hops"] == 0 and s["max_tilt_deg"] == 0.0
