@@ -32,18 +32,35 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import itertools
+import math
+import numbers
 from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+# Fixed thresholds of the algorithm (the tunable ones are ILQRConfig fields).
+# FDDP step with a negative expected change (gaps being closed): accept a cost increase up
+# to this multiple of the predicted one, as Crocoddyl's SolverFDDP (th_acceptnegstep = 2).
+FDDP_NEGATIVE_STEP_RATIO = 2.0
+# Largest gap norm (tangent units) that counts as dynamically feasible: well above the
+# float64 round-off of a rollout, far below a physical defect (and below float32 eps).
+FEASIBLE_GAP = 1e-10
+# Box QP: projected-Newton step lengths, tried in parallel, from the full Newton step down
+# to 1 % for when the projection bends the path far from the Newton direction.
+BOX_QP_STEPS = (1.0, 0.5, 0.25, 0.1, 0.01)
+# Box QP: a control this close to a bound (control units) counts as on it when the final
+# free set is formed, so a round-off away from the bound does not free it.
+BOX_QP_ACTIVE_TOL = 1e-12
+
 
 class ILQRStatus(enum.IntEnum):
     CONVERGED = 0
     MAX_ITERATIONS = 1  # budget reached (the normal outcome of a real-time solve)
     LINE_SEARCH_FAILED = 2  # no step length was accepted at the largest regularisation
-    NONFINITE = 3  # NaN/inf in the input or the derivatives; X and U are NaN
+    NONFINITE = 3  # NaN/inf in an input, at the initial guess or in the result (see solve)
 
 
 def _euclidean_difference(x1, x0):
@@ -106,40 +123,79 @@ class Problem:
         return self.nx if self.ndx is None else self.ndx
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_real(value) -> bool:
+    """A finite Python/NumPy real number (not a bool, not a traced array)."""
+    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
 @dataclasses.dataclass(frozen=True)
 class ILQRConfig:
-    """Static settings (changing one recompiles).
+    """Static settings (changing one recompiles), all validated at construction.
 
     max_iterations: inner iterations per augmented-Lagrangian round; tolerance: stop when
     the expected improvement and the defects are below it (0: run the whole budget);
-    mu_init/mu_min/mu_max/mu_factor: regularisation schedule; line_search: step lengths
-    tried in parallel, largest first; accept_ratio: Armijo fraction of the expected
-    improvement; box_iterations: projected-Newton iterations of the box QP;
-    al_iterations: outer rounds (1 = no constraints handling beyond penalty 0);
+    mu_init/mu_min/mu_max/mu_factor: regularisation schedule (mu is multiplied by
+    mu_factor when a Quu is not positive definite or no step is accepted, divided by it
+    after an accepted step, kept >= mu_min; the solve fails once it passes mu_max);
+    line_search: step lengths tried in parallel, largest first; accept_ratio: Armijo
+    fraction of the expected improvement; box_iterations: projected-Newton iterations of
+    the box QP; al_iterations: outer rounds (1 = no constraints handling beyond penalty 0);
     al_penalty, al_penalty_factor: initial penalty and its growth.
     """
 
     max_iterations: int = 50
-    tolerance: float = 1e-9
-    mu_init: float = 1e-6
-    mu_min: float = 1e-9
-    mu_max: float = 1e8
-    mu_factor: float = 10.0
+    tolerance: float = 1e-9  # Crocoddyl's th_stop
+    mu_init: float = 1e-6  # small enough not to slow a well-posed Newton step
+    mu_min: float = 1e-9  # Crocoddyl's reg_min
+    mu_max: float = 1e8  # Quu = O(mu) then: the step is negligible, so give up
+    mu_factor: float = 10.0  # Crocoddyl's reg_incfactor
     line_search: tuple = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.01)
-    accept_ratio: float = 0.1
-    box_iterations: int = 10
+    accept_ratio: float = 0.1  # Crocoddyl's th_acceptstep
+    box_iterations: int = 10  # projected Newton finds the active set in a few steps
     al_iterations: int = 1
     al_penalty: float = 10.0
     al_penalty_factor: float = 10.0
 
     def __post_init__(self):
-        if self.max_iterations < 1:
-            raise ValueError(f"ILQRConfig.max_iterations must be >= 1, got {self.max_iterations}")
-        if not self.line_search or max(self.line_search) > 1 or min(self.line_search) <= 0:
-            raise ValueError(f"ILQRConfig.line_search must hold steps in (0, 1], got "
-                             f"{self.line_search}")
-        if self.al_iterations < 1:
-            raise ValueError(f"ILQRConfig.al_iterations must be >= 1, got {self.al_iterations}")
+        def require(name, ok, rule):
+            if not ok:
+                raise ValueError(f"ILQRConfig.{name} must be {rule}, got "
+                                 f"{getattr(self, name)!r}")
+
+        require("max_iterations", _is_int(self.max_iterations) and self.max_iterations >= 1,
+                "an int >= 1")
+        require("tolerance", _is_real(self.tolerance) and self.tolerance >= 0,
+                "a finite float >= 0")
+        # mu_min > 0: from mu = 0, mu * mu_factor stays 0 and the PD loop never ends
+        require("mu_min", _is_real(self.mu_min) and self.mu_min > 0, "a finite float > 0")
+        require("mu_max", _is_real(self.mu_max) and self.mu_max >= self.mu_min,
+                f"a finite float >= mu_min = {self.mu_min!r}")
+        require("mu_init", _is_real(self.mu_init) and self.mu_min <= self.mu_init
+                <= self.mu_max, f"a float in [mu_min, mu_max] = [{self.mu_min!r}, "
+                f"{self.mu_max!r}]")
+        require("mu_factor", _is_real(self.mu_factor) and self.mu_factor > 1,
+                "a finite float > 1")
+        steps = self.line_search
+        require("line_search", isinstance(steps, tuple) and len(steps) > 0
+                and all(_is_real(a) and 0 < a <= 1 for a in steps)
+                and all(a > b for a, b in itertools.pairwise(steps)),
+                "a non-empty tuple of floats in (0, 1], strictly decreasing (the first "
+                "accepted step is taken)")
+        require("accept_ratio", _is_real(self.accept_ratio) and 0 < self.accept_ratio < 1,
+                "a float in (0, 1)")
+        require("box_iterations", _is_int(self.box_iterations) and self.box_iterations >= 1,
+                "an int >= 1")
+        require("al_iterations", _is_int(self.al_iterations) and self.al_iterations >= 1,
+                "an int >= 1")
+        require("al_penalty", _is_real(self.al_penalty) and self.al_penalty > 0,
+                "a finite float > 0")
+        require("al_penalty_factor", _is_real(self.al_penalty_factor)
+                and self.al_penalty_factor >= 1, "a finite float >= 1")
 
 
 class ILQRSolution(NamedTuple):
@@ -147,7 +203,11 @@ class ILQRSolution(NamedTuple):
     last backward pass; cost (objective without penalties); status (ILQRStatus, int32);
     iterations (inner iterations in all); max_violation of g <= 0 (0 without
     constraints); defect (largest remaining gap norm); expected_improvement of the last
-    step; multipliers [N, nc] of the constraints; mu (final regularisation)."""
+    step; multipliers [N, nc] of the constraints; mu (final regularisation).
+
+    With status NONFINITE, X, U, K, k and cost are NaN and the other fields are not
+    measurements: max_violation, defect and multipliers may be NaN (max_violation is NaN
+    when the constraints are), so test `status`, never `max_violation <= tol` alone."""
 
     X: jnp.ndarray
     U: jnp.ndarray
@@ -289,7 +349,7 @@ def box_qp(H, g, lower, upper, x0, iterations: int):
         clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
         free = ~clamped
         step = -free_inverse(free) @ grad
-        candidates = jnp.asarray([1.0, 0.5, 0.25, 0.1, 0.01], H.dtype)
+        candidates = jnp.asarray(BOX_QP_STEPS, H.dtype)
         trial = jnp.clip(x[None] + candidates[:, None] * step[None], lower, upper)
         values = jax.vmap(objective)(trial)
         best = jnp.argmin(values)
@@ -297,7 +357,8 @@ def box_qp(H, g, lower, upper, x0, iterations: int):
 
     x = jax.lax.fori_loop(0, iterations, body, jnp.clip(x0, lower, upper))
     grad = g + H @ x
-    clamped = ((x <= lower + 1e-12) & (grad > 0)) | ((x >= upper - 1e-12) & (grad < 0))
+    clamped = (((x <= lower + BOX_QP_ACTIVE_TOL) & (grad > 0))
+               | ((x >= upper - BOX_QP_ACTIVE_TOL) & (grad < 0)))
     free = ~clamped
     return x, free, free_inverse(free)
 
@@ -352,8 +413,15 @@ def _backward(A, B, terms, gaps, U, lower, upper, mu, k_prev, box_iterations, bo
     return _Backward(K, k, Vx, Vxx, Qu, Quu, ok)
 
 
-def _forward(problem: Problem, X, U, bw: _Backward, gaps, alpha, lower, upper, data):
-    """FDDP forward pass of step length alpha: returns (X_try, U_try)."""
+def forward_pass(problem: Problem, X, U, K, k, gaps, alpha, lower, upper, data):
+    """FDDP forward pass (trial) of step length alpha, as the solver's line search runs it.
+
+    From the iterate X [N+1, nx], U [N, nu] with feedback K [N, nu, ndx], feed-forward
+    k [N, nu] and defects gaps [N+1, ndx] (gap_0 = x0 (-) X_0, gap_k+1 = f(X_k, U_k) (-)
+    X_k+1): u_k = clip(U_k + alpha k_k + K_k (x_k (-) X_k), lower, upper) and
+    x_k+1 = f(x_k, u_k) (+) (alpha - 1) gap_k+1 from x_0 = X_0 (+) alpha gap_0, so a step
+    alpha closes that fraction of every gap (Mastalli et al. 2020). lower, upper (nu,).
+    Returns (X_try [N+1, nx], U_try [N, nu])."""
     x0 = problem.retract(X[0], alpha * gaps[0])
 
     def body(x, inputs):
@@ -363,7 +431,7 @@ def _forward(problem: Problem, X, U, bw: _Backward, gaps, alpha, lower, upper, d
         x_next = problem.retract(problem.dynamics(x, u_new, kk, data), (alpha - 1.0) * gap_next)
         return x_next, (x_next, u_new)
 
-    inputs = (X[:-1], U, bw.K, bw.k, gaps[1:], jnp.arange(problem.horizon))
+    inputs = (X[:-1], U, K, k, gaps[1:], jnp.arange(problem.horizon))
     _, (Xn, Un) = jax.lax.scan(body, x0, inputs)
     return jnp.concatenate([x0[None], Xn]), Un
 
@@ -404,7 +472,9 @@ class _State(NamedTuple):
 
 
 def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, penalty,
-           lower, upper, boxed):
+           lower, upper, boxed, valid):
+    """One augmented-Lagrangian round: FDDP iterations (lax.while_loop) from `state`;
+    none where `valid` (scalar bool) is False."""
     lin = linearize(problem)
     alphas = jnp.asarray(config.line_search, x0.dtype)
 
@@ -434,16 +504,16 @@ def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, p
         mu, bw = jax.lax.while_loop(need_more, try_mu,
                                     (jnp.where(bw0.ok, s.mu, s.mu * config.mu_factor), bw0))
 
-        trials = jax.vmap(lambda a: _forward(problem, s.X, s.U, bw, gaps, a, lower, upper,
-                                             data))(alphas)
+        trials = jax.vmap(lambda a: forward_pass(problem, s.X, s.U, bw.K, bw.k, gaps, a,
+                                                 lower, upper, data))(alphas)
         costs = jax.vmap(merit)(*trials)
         expected = jax.vmap(lambda a, Xt: _expected(bw, gaps, s.X, Xt, problem, a))(
             alphas, trials[0])
         decrease = s.cost - costs
-        feasible = jnp.max(jnp.linalg.norm(gaps, axis=1)) <= 1e-10
+        feasible = jnp.max(jnp.linalg.norm(gaps, axis=1)) <= FEASIBLE_GAP
         accept = jnp.isfinite(costs) & jnp.where(
             expected >= 0, decrease >= config.accept_ratio * expected,
-            (~feasible) & (decrease >= 2.0 * expected))
+            (~feasible) & (decrease >= FDDP_NEGATIVE_STEP_RATIO * expected))
         accept = accept & bw.ok
         any_ok = jnp.any(accept)
         best = jnp.argmax(accept)  # alphas are ordered largest first
@@ -459,7 +529,7 @@ def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, p
         return _State(X_new, U_new, bw.K, bw.k, cost_new, mu_next, s.iteration + 1,
                       converged | failed, failed, exp_full)
 
-    state = state._replace(done=jnp.asarray(False), failed=jnp.asarray(False),
+    state = state._replace(done=~valid, failed=jnp.asarray(False),
                            cost=merit(state.X, state.U))
     return jax.lax.while_loop(cond, body, state)
 
@@ -471,6 +541,11 @@ def solve(problem: Problem, x0, U_init, data=None, config: ILQRConfig = ILQRConf
     X_init [N+1, nx]: optional initial state trajectory, which may have defects (FDDP
     warm start); without it U_init is rolled out. multipliers [N, nc]: warm start of
     the augmented-Lagrangian multipliers. Use `solve_box` for bounded controls.
+
+    Status NONFINITE (no iteration is run) when an input holds a NaN/inf (x0, U_init,
+    X_init, multipliers; a NaN bound or a bound infinite on the wrong side) or when the
+    initial guess has a non-finite cost, constraint value, state or gap (e.g. a NaN in
+    `data`); also when the result is non-finite. See ILQRSolution for the fields then.
     """
     inf = jnp.full((problem.nu,), jnp.inf, jnp.result_type(U_init))
     return _solve(problem, x0, U_init, -inf, inf, data, config, X_init, multipliers,
@@ -491,20 +566,32 @@ def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
         raise ValueError(f"U_init must have shape {(N, problem.nu)}, got {U_init.shape}")
     if x0.shape != (problem.nx,):
         raise ValueError(f"x0 must have shape {(problem.nx,)}, got {x0.shape}")
+    if X_init is not None and jnp.shape(X_init) != (N + 1, problem.nx):
+        raise ValueError(f"X_init must have shape {(N + 1, problem.nx)}, got "
+                         f"{jnp.shape(X_init)}")
     dtype = jnp.result_type(x0, U_init)
     x0 = jnp.asarray(x0, dtype)
     lower = jnp.broadcast_to(jnp.asarray(lower, dtype), (problem.nu,))
     upper = jnp.broadcast_to(jnp.asarray(upper, dtype), (problem.nu,))
-    finite_in = jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(U_init))
+    # Non-finite inputs are zeroed so that no NaN enters the (then skipped) iterations.
+    # A bound may be infinite on its own side only; a NaN bound fails both comparisons.
+    finite_in = (jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(U_init))
+                 & jnp.all(lower < jnp.inf) & jnp.all(upper > -jnp.inf))
     U0 = jnp.clip(jnp.where(jnp.isfinite(U_init), U_init, 0.0), lower, upper)
     x0_safe = jnp.where(finite_in, x0, jnp.zeros_like(x0))
     if X_init is None:
         X0 = rollout(problem, x0_safe, U0, data)
     else:
-        X0 = jnp.where(jnp.isfinite(X_init), jnp.asarray(X_init, dtype), 0.0)
+        X_init = jnp.asarray(X_init, dtype)
+        finite_in = finite_in & jnp.all(jnp.isfinite(X_init))
+        X0 = jnp.where(jnp.isfinite(X_init), X_init, 0.0)
     nc = _num_constraints(problem, X0[0], U0[0], data)
-    lam = jnp.zeros((N, nc), dtype) if multipliers is None else jnp.asarray(multipliers,
-                                                                             dtype)
+    if multipliers is None:
+        lam = jnp.zeros((N, nc), dtype)
+    else:
+        lam = jnp.asarray(multipliers, dtype)
+        finite_in = finite_in & jnp.all(jnp.isfinite(lam))
+        lam = jnp.where(jnp.isfinite(lam), lam, 0.0)
     ndx = problem.tangent_size
     state = _State(X0, U0, jnp.zeros((N, problem.nu, ndx), dtype),
                    jnp.zeros((N, problem.nu), dtype), jnp.asarray(jnp.inf, dtype),
@@ -517,10 +604,18 @@ def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
         return jax.vmap(lambda x, u, k: problem.constraints(x, u, k, data))(
             X[:-1], U, jnp.arange(N))
 
+    # Non-finite data (a NaN obstacle centre, reference, parameter) shows at the initial
+    # guess: in its states (a rollout), gaps (an X_init), cost or constraint values.
+    valid = (finite_in & jnp.all(jnp.isfinite(X0))
+             & jnp.isfinite(total_cost(problem, X0, U0, data))
+             & jnp.all(jnp.isfinite(violations(X0, U0))))
+    if X_init is not None:  # a rollout's gaps are zero wherever its states are finite
+        valid = valid & jnp.all(jnp.isfinite(_gaps(problem, x0_safe, X0, U0, data)))
+
     def outer(carry, _):
         state, lam, penalty, total = carry
         state = _inner(problem, config, x0_safe, state, data, lam, penalty, lower, upper,
-                       boxed)
+                       boxed, valid)
         g = violations(state.X, state.U)
         lam = jnp.maximum(0.0, lam + penalty * g)
         penalty = penalty * config.al_penalty_factor
@@ -537,8 +632,8 @@ def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
     defect = jnp.max(jnp.linalg.norm(gaps, axis=1))
     cost = total_cost(problem, state.X, state.U, data)
     finite_out = (jnp.all(jnp.isfinite(state.X)) & jnp.all(jnp.isfinite(state.U))
-                  & jnp.isfinite(cost))
-    ok = finite_in & finite_out
+                  & jnp.isfinite(cost) & jnp.isfinite(max_violation) & jnp.isfinite(defect))
+    ok = valid & finite_out
     status = jnp.where(~ok, ILQRStatus.NONFINITE,
                        jnp.where(state.failed, ILQRStatus.LINE_SEARCH_FAILED,
                                  jnp.where(state.done, ILQRStatus.CONVERGED,
@@ -554,4 +649,4 @@ def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
 
 
 __all__ = ["Problem", "ILQRConfig", "ILQRSolution", "ILQRStatus", "solve", "solve_box",
-           "linearize", "rollout", "total_cost", "box_qp"]
+           "linearize", "rollout", "forward_pass", "total_cost", "box_qp"]

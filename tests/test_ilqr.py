@@ -1,5 +1,11 @@
 """iLQR/FDDP against independent references: Riccati, a dense QP, scipy, vmap."""
 
+import dataclasses
+import functools
+import math
+import re
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -57,7 +63,8 @@ X0 = np.array([1.0, -0.5, 0.3, 0.2])
 @pytest.mark.parametrize("make", [lq_problem, lq_residual_problem])
 def test_one_iteration_reaches_lqr(make):
     problem = make()
-    cfg = ilqr.ILQRConfig(max_iterations=1, tolerance=0.0, mu_init=0.0, mu_min=0.0)
+    # mu far below Quu's scale (mu > 0 is required): the exact Riccati step to round-off
+    cfg = ilqr.ILQRConfig(max_iterations=1, tolerance=0.0, mu_init=1e-15, mu_min=1e-15)
     sol = jax.jit(lambda x0, U: ilqr.solve(problem, x0, U, None, cfg))(jnp.asarray(X0),
                                                                       jnp.zeros((N, 2)))
     U_ref, J_ref = riccati(X0)
@@ -138,30 +145,44 @@ def test_pendulum_swing_up_matches_scipy():
     assert float(jnp.abs(sol.X[-1, 0] - jnp.pi)) < 0.05
 
 
-def test_augmented_lagrangian_keeps_obstacle_distance():
-    """A point mass from (0,0) to (2,0) must keep 0.5 m from an obstacle at (1, 0.05)."""
-    dt, radius = 0.1, 0.5
-    obstacle = jnp.array([1.0, 0.05])
+class Scene(NamedTuple):
+    """Problem data of the point mass: keep-out centre (2,) m, goal state (4,), damping 1/s."""
+
+    centre: jnp.ndarray
+    goal: jnp.ndarray
+    damping: jnp.ndarray
+
+
+def point_mass_problem(horizon, radius=0.5, dt=0.1):
+    """Planar double integrator x = [p (2), v (2)], u = acceleration (2,), which must keep
+    `radius` from the scene's centre: g = radius^2 - |p - centre|^2 <= 0."""
 
     def dynamics(x, u, k, d):
-        v = x[2:] + dt * u
+        v = x[2:] + dt * (u - d.damping * x[2:])
         return jnp.concatenate([x[:2] + dt * v, v])
 
-    goal = jnp.array([2.0, 0.0, 0.0, 0.0])
-    problem = ilqr.Problem(
+    return ilqr.Problem(
         dynamics=dynamics,
-        running_cost=lambda x, u, k, d: 0.1 * u @ u + 0.1 * jnp.sum((x - goal) ** 2),
-        terminal_cost=lambda x, d: 100.0 * jnp.sum((x - goal) ** 2),
-        constraints=lambda x, u, k, d: jnp.array([radius**2 - jnp.sum((x[:2] - d) ** 2)]),
-        horizon=30, nx=4, nu=2)
+        running_cost=lambda x, u, k, d: 0.1 * u @ u + 0.1 * jnp.sum((x - d.goal) ** 2),
+        terminal_cost=lambda x, d: 100.0 * jnp.sum((x - d.goal) ** 2),
+        constraints=lambda x, u, k, d: jnp.array([radius**2 - jnp.sum((x[:2] - d.centre)
+                                                                       ** 2)]),
+        horizon=horizon, nx=4, nu=2)
+
+
+def test_augmented_lagrangian_keeps_obstacle_distance():
+    """A point mass from (0,0) to (2,0) must keep 0.5 m from an obstacle at (1, 0.05)."""
+    radius = 0.5
+    scene = Scene(jnp.array([1.0, 0.05]), jnp.array([2.0, 0.0, 0.0, 0.0]), jnp.asarray(0.0))
+    problem = point_mass_problem(30, radius)
     cfg = ilqr.ILQRConfig(max_iterations=100, tolerance=1e-10, al_iterations=6,
                           al_penalty=10.0, al_penalty_factor=5.0)
     sol = jax.jit(lambda x0, U, d: ilqr.solve(problem, x0, U, d, cfg))(
-        jnp.zeros(4), jnp.zeros((30, 2)).at[:, 1].set(0.01), obstacle)
-    dist = jnp.linalg.norm(sol.X[:-1, :2] - obstacle, axis=1)
+        jnp.zeros(4), jnp.zeros((30, 2)).at[:, 1].set(0.01), scene)
+    dist = jnp.linalg.norm(sol.X[:-1, :2] - scene.centre, axis=1)
     assert float(jnp.min(dist)) >= radius - 1e-4, float(jnp.min(dist))
     assert float(sol.max_violation) <= 1e-4
-    assert float(jnp.linalg.norm(sol.X[-1, :2] - goal[:2])) < 0.05
+    assert float(jnp.linalg.norm(sol.X[-1, :2] - scene.goal[:2])) < 0.05
 
 
 def test_vmap_equals_separate_solves():
@@ -201,3 +222,132 @@ def test_nonfinite_input_is_reported():
         ilqr.Problem(lambda x, u, k, d: x, None, lambda x, d: 0.0, horizon=2, nx=1, nu=1)
     with pytest.raises(ValueError, match="line_search"):
         ilqr.ILQRConfig(line_search=(2.0,))
+
+
+# --------------------------------------------------------------------------------------
+# non-finite inputs and data
+# --------------------------------------------------------------------------------------
+NF_HORIZON = 15
+NF_CONFIG = ilqr.ILQRConfig(max_iterations=10, tolerance=1e-10, al_iterations=4)
+
+
+def nominal_inputs():
+    """Finite inputs: the straight path to the goal crosses the keep-out disc."""
+    scene = Scene(jnp.array([1.0, 0.05]), jnp.array([2.0, 0.0, 0.0, 0.0]), jnp.asarray(0.1))
+    return dict(x0=jnp.zeros(4), U=jnp.zeros((NF_HORIZON, 2)).at[:, 1].set(0.01),
+                lower=-jnp.full(2, 5.0), upper=jnp.full(2, 5.0), scene=scene,
+                multipliers=jnp.zeros((NF_HORIZON, 1)))
+
+
+@functools.cache
+def nf_solver():
+    """One jitted solve_box for all cases, every input traced (X_init=None retraces)."""
+    problem = point_mass_problem(NF_HORIZON)
+    return jax.jit(lambda x0, U, lower, upper, scene, multipliers, X_init=None:
+                   ilqr.solve_box(problem, x0, U, lower, upper, scene, NF_CONFIG,
+                                  X_init=X_init, multipliers=multipliers))
+
+
+def nf_inputs(with_X_init: bool):
+    args = nominal_inputs()
+    if with_X_init:  # a defect-free warm start
+        args["X_init"] = ilqr.rollout(point_mass_problem(NF_HORIZON), args["x0"], args["U"],
+                                      args["scene"])
+    return args
+
+
+NAN = float("nan")
+NONFINITE_CASES = {  # case: (input replaced, its non-finite value from the nominal inputs)
+    "x0_nan": ("x0", lambda a: a["x0"].at[1].set(NAN)),
+    "x0_inf": ("x0", lambda a: a["x0"].at[2].set(jnp.inf)),
+    "U_init_nan": ("U", lambda a: a["U"].at[3, 0].set(NAN)),
+    "lower_nan": ("lower", lambda a: a["lower"].at[0].set(NAN)),
+    "upper_minus_inf": ("upper", lambda a: a["upper"].at[1].set(-jnp.inf)),
+    "multipliers_nan": ("multipliers", lambda a: a["multipliers"].at[4, 0].set(NAN)),
+    "X_init_nan": ("X_init", lambda a: a["X_init"].at[5, 2].set(NAN)),
+    # data: NaN only in the constraints, the cost, or the dynamics (with X_init: the gaps)
+    "centre_nan": ("scene", lambda a: a["scene"]._replace(centre=jnp.array([NAN, 0.05]))),
+    "goal_nan": ("scene", lambda a: a["scene"]._replace(goal=a["scene"].goal.at[0].set(NAN))),
+    "damping_nan": ("scene", lambda a: a["scene"]._replace(damping=jnp.asarray(NAN))),
+}
+
+
+@pytest.mark.parametrize(("case", "with_X_init"), [
+    (case, with_X_init) for case in NONFINITE_CASES for with_X_init in (False, True)
+    if with_X_init or case != "X_init_nan"])
+def test_nonfinite_input_or_data_gives_nonfinite(case, with_X_init):
+    """Regression: a NaN keep-out centre gave LINE_SEARCH_FAILED, the initial guess and a
+    finite cost."""
+    args = nf_inputs(with_X_init)
+    key, make = NONFINITE_CASES[case]
+    args[key] = make(args)
+    sol = nf_solver()(**args)
+    assert int(sol.status) == ilqr.ILQRStatus.NONFINITE
+    assert int(sol.iterations) == 0  # nothing to iterate on
+    assert np.all(np.isnan(sol.X)) and np.all(np.isnan(sol.U)) and np.isnan(float(sol.cost))
+
+
+@pytest.mark.parametrize("with_X_init", [False, True], ids=["rollout", "X_init"])
+def test_finite_data_solves_and_batch_lanes_are_independent(with_X_init):
+    """Finite data solves (cost decreases, iterations run); in a vmapped batch a lane with
+    a NaN centre is NONFINITE while the finite lane equals its own solve."""
+    args = nf_inputs(with_X_init)
+    problem = point_mass_problem(NF_HORIZON)
+    solver = nf_solver()
+    sol = solver(**args)
+    assert int(sol.status) in (ilqr.ILQRStatus.CONVERGED, ilqr.ILQRStatus.MAX_ITERATIONS)
+    assert int(sol.iterations) > 0
+    X_guess = ilqr.rollout(problem, args["x0"], args["U"], args["scene"])
+    assert float(sol.cost) < 0.5 * float(ilqr.total_cost(problem, X_guess, args["U"],
+                                                          args["scene"]))
+    assert 0.0 <= float(sol.max_violation) < 1e-2  # 4 AL rounds: nearly feasible
+
+    scenes = jax.tree.map(lambda a, b: jnp.stack([a, b]), args["scene"],
+                          args["scene"]._replace(centre=jnp.array([NAN, 0.05])))
+    rest = {key: value for key, value in args.items() if key != "scene"}
+    batch = jax.vmap(lambda scene: solver(scene=scene, **rest))(scenes)
+    assert int(batch.status[0]) == int(sol.status)
+    assert int(batch.status[1]) == ilqr.ILQRStatus.NONFINITE
+    np.testing.assert_allclose(batch.U[0], sol.U, atol=1e-10)
+
+
+# --------------------------------------------------------------------------------------
+# configuration validation
+# --------------------------------------------------------------------------------------
+BAD_CONFIG = [
+    ("max_iterations", 0), ("max_iterations", 2.5), ("max_iterations", True),
+    ("tolerance", -1e-3), ("tolerance", math.nan), ("tolerance", math.inf),
+    ("tolerance", "1e-9"),
+    ("mu_init", 1e-12), ("mu_init", 1e9), ("mu_init", math.nan),  # outside [mu_min, mu_max]
+    ("mu_min", 0.0), ("mu_min", -1.0), ("mu_min", math.nan),
+    ("mu_max", 1e-10), ("mu_max", math.inf),
+    ("mu_factor", 1.0), ("mu_factor", 0.5), ("mu_factor", math.inf),
+    ("line_search", ()), ("line_search", (2.0,)), ("line_search", (0.0,)),
+    ("line_search", (0.5, 1.0)), ("line_search", (1.0, 1.0)), ("line_search", [1.0, 0.5]),
+    ("line_search", (math.nan,)), ("line_search", ("1",)),
+    ("accept_ratio", 0.0), ("accept_ratio", 1.0), ("accept_ratio", math.nan),
+    ("box_iterations", 0), ("box_iterations", 1.5),
+    ("al_iterations", 0), ("al_iterations", 2.0),
+    ("al_penalty", 0.0), ("al_penalty", -1.0), ("al_penalty", math.inf),
+    ("al_penalty_factor", 0.5), ("al_penalty_factor", math.nan),
+]
+
+
+def test_every_config_field_has_a_rejection_case():
+    assert {f.name for f in dataclasses.fields(ilqr.ILQRConfig)} == {f for f, _ in BAD_CONFIG}
+
+
+@pytest.mark.parametrize(("field", "value"), BAD_CONFIG,
+                         ids=[f"{f}={v!r}" for f, v in BAD_CONFIG])
+def test_config_rejects_bad_field(field, value):
+    with pytest.raises(ValueError, match=rf"^ILQRConfig\.{field} must be .*got "
+                                         rf"{re.escape(repr(value))}$"):
+        ilqr.ILQRConfig(**{field: value})
+
+
+def test_config_accepts_edge_values():
+    ilqr.ILQRConfig()
+    ilqr.ILQRConfig(max_iterations=1, tolerance=0.0, mu_init=1e-9, mu_min=1e-9, mu_max=1e-9,
+                    line_search=(1,), accept_ratio=0.5, box_iterations=1, al_iterations=1,
+                    al_penalty=1e-3, al_penalty_factor=1.0)
+    ilqr.ILQRConfig(max_iterations=np.int64(3), tolerance=np.float64(1e-6))
