@@ -1,6 +1,7 @@
-"""Cross-checks of dynamics.py against MuJoCo (C) and MJX on the same robot."""
+"""Cross-checks on the MuJoCo twin: dynamics.py against MuJoCo (C), and MJX against C."""
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -8,13 +9,22 @@ import mujoco
 import numpy as np
 import pytest
 
-from dash_jax import dynamics, mjx_model
+from dash_jax import dynamics, mjx_model, state
 
 M_RTOL = 1e-9  # relative, on the Frobenius norm of M
 H_RTOL = 1e-9  # relative, on the norm of h
 JAC_ATOL = 1e-12  # [m per unit velocity]
+FOOT_ATOL = 1e-12  # [m] same rigid-body transform in both
 FLIGHT_ATOL = 1e-6  # [m] position after 1 s of free flight at a 1 ms step
 N_SAMPLES = 50
+# MJX against C on the same MjModel, float64, same algorithms (CRB, RNE, Euler with
+# implicit damping): only rounding differs (observed ~1e-16 relative)
+MJX_M_RTOL = 1e-12  # relative, max |M - M_c| / max |M_c| per state
+MJX_FORCE_RTOL = 1e-12  # relative, same norm, on qfrc_bias and qfrc_passive
+MJX_XPOS_ATOL = 1e-12  # [m] body origins, world frame, a few metres from the origin
+MJX_STEP_ATOL = 1e-12  # [m, -, m/s, rad/s] qpos and qvel after one 1 ms step
+MJX_LIFT = 4.0  # [m] added to the base height: the foot (< 1.2 m away) clears the ground
+N_MJX_STATES = 8  # vmapped: one compilation whatever the number
 
 
 def random_states(params, n, seed=0):
@@ -71,7 +81,7 @@ def test_foot_kinematics_match_mujoco(params, mj, jitted):
     for q, v in random_states(params, N_SAMPLES, seed=1):
         mj_forward(model, data, q, v)
         p = np.asarray(pos(params, jnp.asarray(q)))
-        np.testing.assert_allclose(p, data.site("foot").xpos, atol=1e-12)
+        np.testing.assert_allclose(p, data.site("foot").xpos, atol=FOOT_ATOL)
         jacp = np.zeros((3, 7))
         mujoco.mj_jac(model, data, jacp, None, p, leg)
         np.testing.assert_allclose(np.asarray(jac(params, jnp.asarray(q))), jacp, atol=JAC_ATOL)
@@ -93,7 +103,7 @@ def test_free_flight_under_body_wrench_matches_mujoco(params):
     dt, n = 0.001, 1000
 
     def step(x, _):
-        q, _ = dynamics.split(x)
+        q, _ = state.split(x)
         tau = dynamics.generalized_force(p, q, jnp.asarray(force), jnp.asarray(moment))
         return dynamics.free_step(p, x, tau, dt), None
 
@@ -101,7 +111,7 @@ def test_free_flight_under_body_wrench_matches_mujoco(params):
         jnp.concatenate([q0, v0]))
     for _ in range(n):
         R = np.zeros(9)
-        mujoco.mju_quat2Mat(R, data.qpos[3:7])
+        mujoco.mju_quat2Mat(R, state.quaternion(data.qpos))
         R = R.reshape(3, 3)
         # xfrc_applied acts at the body COM (the base origin), world frame
         data.xfrc_applied[base, :3] = R @ force
@@ -113,24 +123,98 @@ def test_free_flight_under_body_wrench_matches_mujoco(params):
     assert abs(data.qpos[2] - 2.0) > 0.1  # it really moved
 
 
-def test_mjx_matches_mujoco(params):
+class Fields(NamedTuple):
+    """What is compared between MJX and C, for a batch of states [N, ...]."""
+
+    M: np.ndarray  # [N, 7, 7] dense joint-space inertia
+    qfrc_bias: np.ndarray  # [N, 7] gravity + Coriolis/centrifugal
+    qfrc_passive: np.ndarray  # [N, 7] spring + damper on the leg
+    xpos: np.ndarray  # [N, nbody, 3] [m] body frame origins, world
+    qpos_next: np.ndarray  # [N, 8] after one step
+    qvel_next: np.ndarray  # [N, 7] after one step
+
+
+class Comparison(NamedTuple):
+    mjx: Fields
+    c: Fields
+    qpos: np.ndarray  # [N, 8] the starting states
+    qvel: np.ndarray  # [N, 7]
+
+
+@pytest.fixture(scope="module")
+def mjx_vs_c(params):
+    """`Fields` of MuJoCo C and of MJX on the same model and the same random states.
+
+    The states are in free flight (no contact, leg between its stops), which the C side
+    confirms with ncon = nefc = 0. MJX runs once, vmapped over the states, under one jit.
+    """
     from mujoco import mjx
 
-    # MJX 3.17 fails to trace a model whose contacts are all disabled: keep the ground
-    # and lift the robot well above it instead
-    model, mx = mjx_model.load_mjx(params)
-    (q, v), = random_states(params, 1, seed=4)
-    q[2] = 5.0
-    q[7] = 0.05
-    dx = mjx.make_data(mx).replace(qpos=jnp.asarray(q), qvel=jnp.asarray(v))
-    dx = jax.jit(mjx.forward)(mx, dx)
-    M = np.asarray(dynamics.mass_matrix(params, jnp.asarray(q)))
-    Mx = np.asarray(mjx.full_m(mx, dx)) if hasattr(mjx, "full_m") else None
-    if Mx is not None:
-        np.testing.assert_allclose(Mx, M, rtol=1e-8, atol=1e-10)
-    h = np.asarray(dynamics.bias_forces(params, jnp.asarray(q), jnp.asarray(v)))
-    hx = np.asarray(dx.qfrc_bias - dx.qfrc_passive)
-    np.testing.assert_allclose(hx, h, rtol=1e-8, atol=1e-9)
+    # the shipped twin, ground included: MJX 3.17 cannot trace a model with contacts
+    # disabled and an elliptic cone (solver._update_constraint indexes with an empty float
+    # array), so the robot is lifted clear of the ground instead
+    model = mjx_model.load_model(params)
+    data = mujoco.MjData(model)
+    states = random_states(params, N_MJX_STATES, seed=4)
+    qs = np.array([q + [0, 0, MJX_LIFT, 0, 0, 0, 0, 0] for q, _ in states])
+    vs = np.array([v for _, v in states])
+
+    c = []
+    for q, v in zip(qs, vs, strict=True):
+        mj_forward(model, data, q, v)
+        assert data.ncon == 0 and data.nefc == 0, (data.ncon, data.nefc)
+        M = np.zeros((model.nv, model.nv))
+        mujoco.mj_fullM(model, data, M)
+        forward = (M, data.qfrc_bias.copy(), data.qfrc_passive.copy(), data.xpos.copy())
+        mujoco.mj_step(model, data)
+        c.append(Fields(*forward, data.qpos.copy(), data.qvel.copy()))
+    c = Fields(*map(np.array, zip(*c, strict=True)))
+
+    mx = mjx.put_model(model)
+    dx = mjx.put_data(model, mujoco.MjData(model))
+
+    def one(q, v):
+        # mjx.step, like mj_step with the Euler integrator, runs the forward pass at the
+        # starting state and then integrates: M, qfrc_* and xpos belong to (q, v)
+        d = mjx.step(mx, dx.replace(qpos=q, qvel=v))
+        return Fields(mjx.full_m(mx, d), d.qfrc_bias, d.qfrc_passive, d.xpos, d.qpos, d.qvel)
+
+    x = jax.jit(jax.vmap(one))(jnp.asarray(qs), jnp.asarray(vs))
+    assert x.M.dtype == jnp.float64  # tests/conftest.py enables x64
+    return Comparison(Fields(*map(np.asarray, x)), c, qs, vs)
+
+
+def _worst_relative(a, b):
+    """max over states of max|a - b| / max|b|."""
+    axes = tuple(range(1, a.ndim))
+    return float(np.max(np.max(np.abs(a - b), axis=axes) / np.max(np.abs(b), axis=axes)))
+
+
+def test_mjx_mass_matrix_matches_c(mjx_vs_c):
+    x, c = mjx_vs_c.mjx, mjx_vs_c.c
+    assert _worst_relative(x.M, c.M) < MJX_M_RTOL
+    np.testing.assert_array_equal(x.M, np.swapaxes(x.M, 1, 2))
+
+
+def test_mjx_bias_and_passive_forces_match_c(mjx_vs_c):
+    x, c = mjx_vs_c.mjx, mjx_vs_c.c
+    assert _worst_relative(x.qfrc_bias, c.qfrc_bias) < MJX_FORCE_RTOL
+    assert _worst_relative(x.qfrc_passive, c.qfrc_passive) < MJX_FORCE_RTOL
+
+
+def test_mjx_body_positions_match_c(mjx_vs_c):
+    x, c, qs = mjx_vs_c.mjx, mjx_vs_c.c, mjx_vs_c.qpos
+    np.testing.assert_allclose(x.xpos, c.xpos, rtol=0, atol=MJX_XPOS_ATOL)
+    np.testing.assert_allclose(c.xpos[:, 1], qs[:, :3])  # body 1 is the base, at q[:3]
+
+
+def test_mjx_step_matches_c_in_free_flight(mjx_vs_c):
+    x, c, qs, vs = mjx_vs_c
+    np.testing.assert_allclose(x.qpos_next, c.qpos_next, rtol=0, atol=MJX_STEP_ATOL)
+    np.testing.assert_allclose(x.qvel_next, c.qvel_next, rtol=0, atol=MJX_STEP_ATOL)
+    # the step moved the state by far more than the tolerance (g dt alone is 1e-2 m/s)
+    assert np.min(np.max(np.abs(c.qvel_next - vs), axis=1)) > 1e6 * MJX_STEP_ATOL
+    assert np.min(np.max(np.abs(c.qpos_next - qs), axis=1)) > 1e6 * MJX_STEP_ATOL
 
 
 def test_mjcf_rejects_bad_options(params):
