@@ -84,28 +84,30 @@ def _setup(args):
 
 
 def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
+    import dataclasses
+
     import jax
     import numpy as np
 
-    from dash_jax import DashParams, metrics, mpc, scenarios, sim
+    from dash_jax import DashParams, metrics, mpc, plants, scenarios, sim
 
     params = DashParams.default().validate() if params is None else params
-    kwargs = {} if duration is None else {"duration": duration}
-    scenario = scenarios.SCENARIOS[name](params, **kwargs)
+    scenario = scenarios.SCENARIOS[name](params, **scenario_kwargs(args, name, duration))
     pushes = [(p[0], p[1:]) for p in (args.push or [])]
-    plant = sim.plant(params, scenario.plant.terrain, pushes)
+    plant = plants.plant(plant_params(args, params), scenario.plant.terrain, pushes)
     overrides = {} if args.iterations is None else {"iterations": args.iterations}
     controller = mpc.Controller(mpc.MPCConfig(**overrides))
-    config = sim.SimConfig(plant_dt=args.plant_dt, inner_loop=not args.direct_vanes,
-                           latency_steps=args.latency_steps,
-                           noise=tuple(args.noise) if args.noise else (0.0,) * 4)
+    config = sim_config(args)
     if tick_fn is None:
-        tick_fn = jax.jit(sim.make_tick(controller, config))
+        tick_fn = (jax.jit(sim.make_tick(controller, config)) if config.plant_kind.jittable
+                   else sim.make_host_tick(controller, config))
     x0 = np.asarray(scenario.x0, np.float32 if args.float32 else np.float64)
     print(f"{name}: {scenario.description}; {scenario.duration:.1f} s, MPC N = "
-          f"{controller.config.horizon} x {controller.config.dt} s, plant dt "
+          f"{controller.config.horizon} x {controller.config.dt} s, plant {args.plant} at "
           f"{config.plant_dt * 1e3:.1f} ms, attitude loop "
-          f"{'off (MPC vanes)' if args.direct_vanes else 'on'}")
+          f"{'off (MPC vanes)' if args.direct_vanes else 'on'}; latency "
+          f"{args.latency_ms:g} ms, state delay {args.state_delay_ms:g} ms, motor lag "
+          f"{config.motor_time_constant * 1e3:g} ms")
     result = sim.simulate(controller, scenario.task, plant, x0, scenario.duration, config,
                           seed=args.seed, progress=_progress(name, args.quiet, config.plant_dt),
                           tick_fn=tick_fn)
@@ -114,6 +116,9 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
         summary.update(scenarios.phases_around(result, scenario))
     summary["checks"] = {k: {"value": v, "passed": bool(ok)} for k, (v, ok) in
                          scenarios.check(name, summary).items()}
+    summary["loop"] = {"plant": args.plant, "plant_dt_s": config.plant_dt,
+                       **{f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+                          if f.name not in ("gains", "plant_kind", "plant_dt")}}
     out = os.path.join(args.out, name)
     os.makedirs(out, exist_ok=True)
     result.save(os.path.join(out, f"{name}.npz"), os.path.join(out, f"{name}.json"), summary)
@@ -146,6 +151,8 @@ def _print_summary(name, summary, figures):
         print(f"  {label:<30s} {fmt.format(*[summary[k] for k in keys])}")
     print(f"  {'controller status':<30s} {summary['controller_status']}")
     print(f"  {'plant step status':<30s} {summary['plant_step_status']}")
+    if summary.get("crashed"):
+        print(f"  {'crash':<30s} {summary['crash_reason']} at {summary['crash_time_s']:.2f} s")
     for label, check in summary["checks"].items():
         print(f"  [{'PASS' if check['passed'] else 'FAIL'}] {label} "
               f"({check['value']:.4g})")
@@ -189,6 +196,52 @@ def _compare(args) -> int:
     return 0 if ratio <= PAPER_RATIO else 1
 
 
+def scenario_kwargs(args, name, duration=None) -> dict:
+    """The scenario's own parameters from the command line (those it takes)."""
+    kwargs = {} if duration is None else {"duration": duration}
+    if args.start_velocity is not None:
+        kwargs["start_velocity"] = tuple(args.start_velocity)
+    if name in ("fly", "traverse") and args.speed is not None:
+        kwargs["speed"] = args.speed
+    if name == "traverse":
+        for key in ("obstacle_x", "strip_length", "strip_width"):
+            if getattr(args, key) is not None:
+                kwargs[key] = getattr(args, key)
+    return kwargs
+
+
+def plant_params(args, params):
+    """The plant's parameters: the controller's, with the command line's model errors."""
+    import dataclasses
+
+    scale = {"body_mass": args.plant_mass_scale, "leg_mass": args.plant_mass_scale,
+             "spring_stiffness": args.plant_spring_scale,
+             "c1": args.plant_thrust_scale, "c2": args.plant_thrust_scale,
+             "c4": args.plant_vane_scale}
+    changed = {k: getattr(params, k) * v for k, v in scale.items() if v != 1.0}
+    if args.plant_friction is not None:
+        changed["friction"] = args.plant_friction
+    return dataclasses.replace(params, **changed).validate() if changed else params
+
+
+def sim_config(args):
+    """`sim.SimConfig` from the command line's loop options."""
+    from dash_jax import plants, sim
+
+    kinds = {"lcp": plants.LCPPlant, "mujoco": plants.MuJoCoPlant, "mjx": plants.MJXPlant}
+    return sim.SimConfig(
+        plant_dt=args.plant_dt, inner_loop=not args.direct_vanes,
+        plant_kind=kinds[args.plant](), actuation_latency=args.latency_ms * 1e-3,
+        state_delay=args.state_delay_ms * 1e-3,
+        max_state_delay=max(0.05, args.state_delay_ms * 1e-3),
+        noise=tuple(args.noise) if args.noise else (0.0,) * 5,
+        motor_time_constant=(sim.MOTOR_TIME_CONSTANT if args.motor_tau_ms is None
+                             else args.motor_tau_ms * 1e-3) if args.actuator_dynamics
+        else 0.0,
+        servo_rate=(sim.SERVO_RATE if args.servo_rate is None else args.servo_rate)
+        if args.actuator_dynamics else float("inf"))
+
+
 def _add_sim_options(p, default_duration):
     p.add_argument("--duration", type=float, default=default_duration,
                    help="simulated time [s]")
@@ -198,10 +251,41 @@ def _add_sim_options(p, default_duration):
                    help="iLQR iterations per tick (default: MPCConfig's)")
     p.add_argument("--direct-vanes", action="store_true",
                    help="apply the MPC's vane angles (no attitude loop)")
-    p.add_argument("--latency-steps", type=int, default=0,
-                   help="plant steps the previous command is held after each tick")
-    p.add_argument("--noise", type=float, nargs=4, metavar=("POS", "ATT", "VEL", "RATE"),
-                   help="measurement noise standard deviations")
+    p.add_argument("--plant", choices=("lcp", "mujoco", "mjx"), default="lcp",
+                   help="the simulated robot: the LCP model, MuJoCo (C) or MJX")
+    p.add_argument("--latency-ms", type=float, default=0.0,
+                   help="actuation latency [ms] (at most one MPC tick)")
+    p.add_argument("--state-delay-ms", type=float, default=0.0,
+                   help="age of the state the MPC sees [ms]")
+    p.add_argument("--noise", type=float, nargs=5,
+                   metavar=("POS", "ATT", "VEL", "RATE", "LEG"),
+                   help="measurement noise standard deviations [m, rad, m/s, rad/s, m]")
+    p.add_argument("--actuator-dynamics", action="store_true",
+                   help="rotor lag and servo rate limit on (documented values unless "
+                        "--motor-tau-ms / --servo-rate)")
+    p.add_argument("--motor-tau-ms", type=float, default=None,
+                   help="rotor speed time constant [ms] (with --actuator-dynamics)")
+    p.add_argument("--servo-rate", type=float, default=None,
+                   help="vane servo rate limit [rad/s] (with --actuator-dynamics)")
+    p.add_argument("--plant-mass-scale", type=float, default=1.0,
+                   help="plant mass / model mass")
+    p.add_argument("--plant-spring-scale", type=float, default=1.0,
+                   help="plant spring stiffness / model's")
+    p.add_argument("--plant-thrust-scale", type=float, default=1.0,
+                   help="plant thrust coefficients c1, c2 / model's")
+    p.add_argument("--plant-vane-scale", type=float, default=1.0,
+                   help="plant vane effectiveness c4 / model's")
+    p.add_argument("--plant-friction", type=float, default=None, help="plant friction")
+    p.add_argument("--start-velocity", type=float, nargs=3, metavar=("VX", "VY", "VZ"),
+                   help="start velocity [m/s]")
+    p.add_argument("--speed", type=float, default=None,
+                   help="commanded speed [m/s] (fly, traverse)")
+    p.add_argument("--obstacle-x", type=float, default=None,
+                   help="strip centre [m] (traverse)")
+    p.add_argument("--strip-length", type=float, default=None,
+                   help="strip length along x [m] (traverse)")
+    p.add_argument("--strip-width", type=float, default=None,
+                   help="strip width [m] (traverse)")
     p.add_argument("--push", type=float, nargs=4, action="append",
                    metavar=("T", "DVX", "DVY", "DVZ"), help="velocity push at time T")
     p.add_argument("--seed", type=int, default=0)
@@ -211,21 +295,127 @@ def _add_sim_options(p, default_duration):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _montecarlo(args) -> int:
+    import json
+
+    _setup(args)
+    import jax
+
+    from dash_jax import montecarlo, mpc, plots
+
+    out = os.path.join(args.out, "montecarlo")
+    if args.replay is not None:
+        return _replay(args, out)
+    overrides = {} if args.iterations is None else {"iterations": args.iterations}
+    controller = mpc.Controller(mpc.MPCConfig(**overrides))
+    config = sim_config(args)
+    dist = (montecarlo.Distributions.nominal() if args.nominal
+            else montecarlo.Distributions())
+    start = time.perf_counter()
+    print(f"montecarlo {args.scenario}: {args.trials} trials, seeds {args.seed} .. "
+          f"{args.seed + args.trials - 1}, plant {args.plant}, devices "
+          f"{jax.local_devices()}")
+
+    def progress(done, total, rep):
+        if args.quiet:
+            return
+        bar = "#" * int(30 * done / total) + "-" * (30 - int(30 * done / total))
+        sys.stderr.write(f"\r{args.scenario} [{bar}] {done}/{total} trials  success "
+                         f"{100 * rep['success_rate']:5.1f} %  crashes "
+                         f"{100 * rep['crash_rate']:5.1f} %  "
+                         f"{time.perf_counter() - start:6.1f} s")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    rep = montecarlo.run(args.scenario, args.trials, args.seed, args.duration, config,
+                         controller, dist, args.batch, out, progress)
+    path = montecarlo.write_report(rep, out)
+    lo, hi = rep["success_ci95"]
+    clo, chi = rep["crash_ci95"]
+    print(f"\n{args.scenario}: success {100 * rep['success_rate']:.1f} % "
+          f"[{100 * lo:.1f}, {100 * hi:.1f}], crashes {100 * rep['crash_rate']:.1f} % "
+          f"[{100 * clo:.1f}, {100 * chi:.1f}] (95 % intervals) of {rep['trials']} trials "
+          f"on {rep['device']} in {rep['wall_s']:.0f} s")
+    if rep["failed_checks"]:
+        print("  failed checks: " + json.dumps(rep["failed_checks"]))
+    for row in rep["failed"][:args.show]:
+        print(f"  seed {row['seed']:6d}: {', '.join(row['failed_checks'])}"
+              + (f" (crash: {row['crash_reason']})" if row["crash_reason"] else ""))
+    if len(rep["failed"]) > args.show:
+        print(f"  ... {len(rep['failed']) - args.show} more in {path}")
+    if not args.no_plots:
+        figure = os.path.join(out, f"{args.scenario}_factors.png")
+        print(f"  plot: {plots.montecarlo_figure(rep, figure)}")
+    print(f"  results: {path}\n  replay one: dash-jax montecarlo {args.scenario} --replay SEED")
+    return 0
+
+
+def _replay(args, out) -> int:
+    """Rerun one Monte Carlo trial by its seed, with the scenario's summary and plots."""
+    import json
+
+    from dash_jax import DashParams, metrics, montecarlo, mpc, plots, scenarios, sim
+
+    duration = args.duration or scenarios.DURATIONS[args.scenario]
+    dist = (montecarlo.Distributions.nominal() if args.nominal
+            else montecarlo.Distributions())
+    trial = montecarlo.draw(args.replay, args.scenario, duration, dist)
+    sc, pl, cond, x0 = montecarlo.build(trial, args.scenario, duration,
+                                        DashParams.default())
+    print(f"replay {args.scenario} seed {args.replay}: {json.dumps(trial.factors)}")
+    overrides = {} if args.iterations is None else {"iterations": args.iterations}
+    controller = mpc.Controller(mpc.MPCConfig(**overrides))
+    config = sim_config(args)
+    result = sim.simulate(controller, sc.task, pl, x0, duration, config, seed=args.replay,
+                          progress=_progress(args.scenario, args.quiet, config.plant_dt),
+                          conditions=cond)
+    summary = metrics.summarize(result)
+    if args.scenario == "traverse":
+        summary.update(scenarios.phases_around(result, sc))
+    summary["checks"] = {k: {"value": v, "passed": bool(ok)} for k, (v, ok) in
+                         scenarios.check(args.scenario, summary).items()}
+    summary["trial"] = trial.factors
+    name = f"{args.scenario}_seed{args.replay}"
+    folder = os.path.join(out, name)
+    os.makedirs(folder, exist_ok=True)
+    result.save(os.path.join(folder, f"{name}.npz"), os.path.join(folder, f"{name}.json"),
+                summary)
+    figures = [] if args.no_plots else plots.scenario_figures(result, name, folder)
+    _print_summary(name, summary, figures)
+    return 0 if all(c["passed"] for c in summary["checks"].values()) else 1
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="dash-jax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    helps = {"hop": ("in-place hopping with position hold", 10.0),
-             "hover": ("take off and hover with position hold", 8.0),
-             "fly": ("flight tracking a 0.5 m/s velocity reference", 8.0),
-             "traverse": ("0.3 m/s command across a strip it may not land on: hop, fly "
-                          "over, hop", 14.0)}
-    for name, (text, duration) in helps.items():
+    from dash_jax.scenarios import DURATIONS
+
+    helps = {"hop": "in-place hopping with position hold",
+             "hover": "take off and hover with position hold",
+             "fly": "flight tracking a velocity reference (0.5 m/s)",
+             "traverse": "velocity command (0.3 m/s) across a strip it may not land on: "
+                         "hop, fly over, hop"}
+    for name, text in helps.items():
         p = sub.add_parser(name, help=text)
-        _add_sim_options(p, duration)
+        _add_sim_options(p, DURATIONS[name])
         p.set_defaults(func=_scenario)
     p = sub.add_parser("compare", help="hopping vs hovering injected effort")
     _add_sim_options(p, 10.0)
     p.set_defaults(func=_compare)
+    p = sub.add_parser("montecarlo", help="randomized closed-loop trials of a scenario: "
+                       "success and crash rates")
+    p.add_argument("scenario", choices=sorted(DURATIONS))
+    _add_sim_options(p, None)
+    p.add_argument("--trials", type=int, default=64)
+    p.add_argument("--batch", type=int, default=None,
+                   help="trials per compiled batch (default: 16 per CPU, 256 per GPU)")
+    p.add_argument("--replay", type=int, default=None, metavar="SEED",
+                   help="rerun the trial of this seed with plots")
+    p.add_argument("--nominal", action="store_true",
+                   help="no randomness (every trial the nominal scenario)")
+    p.add_argument("--show", type=int, default=20, help="failed trials listed")
+    p.set_defaults(func=_montecarlo)
     p = sub.add_parser("flight", help="free flight under an allocated thrust and moment")
     p.add_argument("--thrust-ratio", type=float, default=1.05)
     p.add_argument("--duration", type=float, default=2.0)

@@ -4,6 +4,8 @@
 - tilt: the angle between the body z axis and the world z axis;
 - the paper's injected control effort, int |T(t) - T_min| dt (Sec. VI-A);
 - `passage`: hops before and after an obstacle, flight time above it;
+- `crash`: the first time the robot tipped past `CRASH_TILT`, touched the terrain with
+  a body part other than the foot, or left the finite numbers;
 - `summarize`: every scalar metric of a run as a JSON-ready dict.
 
 Each function takes numpy arrays (a trace X [T, 15], a contact mode [T], ...) or a
@@ -21,6 +23,8 @@ from dash_jax.contact import StepStatus
 from dash_jax.mpc import ControlStatus
 
 MIN_FLIGHT = 0.05  # [s] flight shorter than this does not make the next contact a hop
+CRASH_TILT = np.radians(60.0)  # [rad] past this tilt the robot cannot recover: a crash
+CRASH_REASONS = ("non-finite state", "tilt", "body contact")
 
 
 def contact_phases(mode, plant_dt: float, min_flight: float = MIN_FLIGHT):
@@ -76,6 +80,25 @@ def passage(X, mode, plant_dt: float, ground, min_flight: float = MIN_FLIGHT):
             "contacts_over_obstacle": int(np.sum(over & (mode > 0)))}
 
 
+def crash(X, body_clearance, plant_dt: float) -> dict:
+    """The first crash of a plant trace X [T, 15] with body_clearance [T] [m]: the state
+    is non-finite, the tilt exceeds `CRASH_TILT`, or a collision point of the body other
+    than the foot is at or below the terrain (clearance <= 0). Returns {"crashed",
+    "crash_time_s" (None if not), "crash_reason" (one of `CRASH_REASONS` or None)}."""
+    X = np.asarray(X)
+    finite = np.all(np.isfinite(X), axis=1)
+    tilted = np.zeros(X.shape[0], bool)
+    tilted[finite] = tilt(X[finite]) > CRASH_TILT
+    touched = ~(np.asarray(body_clearance) > 0.0)
+    flags = np.stack([~finite, tilted & finite, touched & finite])  # CRASH_REASONS order
+    hit = flags.any(axis=0)
+    if not hit.any():
+        return {"crashed": False, "crash_time_s": None, "crash_reason": None}
+    i = int(np.argmax(hit))
+    return {"crashed": True, "crash_time_s": (i + 1) * plant_dt,
+            "crash_reason": CRASH_REASONS[int(np.argmax(flags[:, i]))]}
+
+
 def status_counts(status, names) -> dict:
     """{name: count} of an integer status trace, names an IntEnum."""
     status = np.asarray(status)
@@ -97,7 +120,9 @@ def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
     effort = injected_effort(result.thrust, result.thrust_min, result.plant_dt)
     clearance = -np.max(result.keep_out, axis=1) if result.obstacles.size else None
     solve_time = np.asarray(result.solve_time)
+    finite = np.all(np.isfinite(X), axis=1)
     return {
+        **crash(X, result.body_clearance, result.plant_dt),
         "duration_s": duration,
         "hops": int(touchdowns.size),
         "hops_per_s": touchdowns.size / duration,
@@ -105,7 +130,9 @@ def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
         "injected_effort_Ns": effort,
         "mean_injected_thrust_N": effort / duration,
         "mean_thrust_N": float(np.mean(result.thrust)),
-        "max_tilt_deg": float(np.degrees(np.max(tilt(X)))),
+        "max_tilt_deg": float(np.degrees(np.max(tilt(X[finite])))) if finite.any()
+        else None,
+        "min_body_clearance_m": float(np.nanmin(result.body_clearance)),
         "horizontal_drift_m": float(np.max(np.linalg.norm(err[:, :2], axis=1))),
         "position_rms_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
         "steady_position_error_m": float(np.mean(np.linalg.norm(err[half], axis=1))),
@@ -121,14 +148,18 @@ def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
         "plant_step_status": status_counts(result.step_status, StepStatus),
         "plant_failures": int(np.sum(np.asarray(result.step_status) != StepStatus.OK)),
         "iterations_mean": float(np.mean(result.iterations)),
-        "solve_time_median_ms": float(np.median(solve_time) * 1e3),
-        "solve_time_p99_ms": float(np.percentile(solve_time, 99) * 1e3),
+        "solve_time_median_ms": _finite_or_none(np.median(solve_time) * 1e3),
+        "solve_time_p99_ms": _finite_or_none(np.percentile(solve_time, 99) * 1e3),
         # the first tick includes compilation
-        "real_time_factor": float(result.mpc_dt / np.mean(solve_time[1:]))
+        "real_time_factor": _finite_or_none(result.mpc_dt / np.mean(solve_time[1:]))
         if solve_time.size > 1 else None,
         "final_position_m": [float(v) for v in state.position(X[-1])],
     }
 
 
-__all__ = ["MIN_FLIGHT", "contact_phases", "tilt", "injected_effort", "cumulative_effort",
-           "passage", "status_counts", "summarize"]
+def _finite_or_none(value):
+    return float(value) if np.isfinite(value) else None
+
+
+__all__ = ["MIN_FLIGHT", "CRASH_TILT", "CRASH_REASONS", "crash", "contact_phases", "tilt",
+           "injected_effort", "cumulative_effort", "passage", "status_counts", "summarize"]

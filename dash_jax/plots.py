@@ -128,6 +128,42 @@ def effort_comparison_figure(results, path):
     return _save(fig, path)
 
 
+def montecarlo_figure(rep, path, bins: int = 5):
+    """Success rate against each drawn factor of a Monte Carlo report
+    (`montecarlo.report`): trials binned by the factor's value, each bin's rate with its
+    95 % interval; crashes as red ticks."""
+    from dash_jax import montecarlo
+
+    table = montecarlo.factor_table(rep)
+    crashed = np.array([r["crashed"] for r in rep["results"]], bool)
+    cols = 4
+    rows = -(-len(table) // cols)
+    fig = Figure(figsize=(3.2 * cols, 2.4 * rows))
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    for ax, (name, (values, success)) in zip(axes, table.items(), strict=False):
+        lo, hi = float(np.min(values)), float(np.max(values))
+        edges = np.linspace(lo, hi if hi > lo else lo + 1e-9, bins + 1)
+        which = np.clip(np.digitize(values, edges) - 1, 0, bins - 1)
+        centres, rates, errs = [], [], []
+        for b in range(bins):
+            sel = which == b
+            if sel.any():
+                low, high = montecarlo.wilson(int(success[sel].sum()), int(sel.sum()))
+                rate = success[sel].mean()
+                centres.append(0.5 * (edges[b] + edges[b + 1]))
+                rates.append(rate)
+                errs.append((rate - low, high - rate))
+        ax.errorbar(centres, rates, yerr=np.array(errs).T, fmt="o-", ms=3)
+        ax.plot(values[crashed], np.zeros(crashed.sum()), "|", color="tab:red")
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_title(name, fontsize=9)
+    for ax in axes[len(table):]:
+        ax.set_visible(False)
+    fig.suptitle(f"{rep['scenario']}: success rate {100 * rep['success_rate']:.1f} % of "
+                 f"{rep['trials']} trials against each factor (red: crashes)")
+    return _save(fig, path)
+
+
 def _cumulative_effort(result):
     return metrics.cumulative_effort(result.thrust, result.thrust_min, result.plant_dt)
 

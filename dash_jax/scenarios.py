@@ -7,11 +7,11 @@ the reference, the obstacles and the terrain differ:
 - hover: position hold 1.5 m up (energy target: at rest there), from standing;
 - fly: a 0.5 m/s velocity reference at 1.5 m, from hover;
 - traverse: a 0.3 m/s velocity command at hopping height across a strip the robot may
-  not land on: keep-out spheres buried under it forbid every foothold on and next to
+  not land on: a keep-out zone buried under it forbids every foothold on and next to
   it, so the robot has to fly over it. No schedule says when; the plan decides.
 
-`check(name, summary)` evaluates the acceptance criteria of a scenario (issue 5) and
-returns {criterion: (value, passed)}.
+`check(name, summary)` evaluates the acceptance criteria of a scenario and returns
+{criterion: (value, passed)}; every scenario's include "no crash".
 """
 
 from __future__ import annotations
@@ -20,13 +20,14 @@ import dataclasses
 
 import numpy as np
 
-from dash_jax import dynamics, metrics, sim, state, terrain
+from dash_jax import dynamics, metrics, plants, sim, state, terrain
 from dash_jax import task as task_lib
 from dash_jax.params import DashParams
 
 HOP_APEX = 0.10  # [m] energy target of hopping: a 10 cm hop
-OBSTACLE_SLOTS = 8  # keep-out slots of every scenario's task (one shape, one compile)
+OBSTACLE_SLOTS = 2  # keep-out slots of every scenario's task (one shape, one compile)
 CRUISE_HEIGHT = 1.5  # [m] base height of hover and flight
+DURATIONS = {"hop": 10.0, "hover": 8.0, "fly": 8.0, "traverse": 14.0}  # [s] defaults
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,10 +37,15 @@ class Scenario:
     name: str
     description: str
     task: task_lib.Task
-    plant: sim.Plant
+    plant: plants.Plant
     x0: np.ndarray
     duration: float
     obstacle_x: float | None = None  # box centre [m] (traverse)
+
+
+def _start(position, velocity):
+    """The start state: upright at `position` [m], base velocity `velocity` [m/s]."""
+    return np.asarray(state.make_state(position, velocity=velocity))
 
 
 def _task(params, reference, spheres=(), ground=None):
@@ -48,48 +54,50 @@ def _task(params, reference, spheres=(), ground=None):
                          task_lib.Weights.default(), params)
 
 
-def hop(params: DashParams, duration: float = 10.0) -> Scenario:
+def hop(params: DashParams, duration: float = DURATIONS["hop"],
+        start_velocity=(0.0, 0.0, 0.0)) -> Scenario:
     z0 = float(dynamics.standing_height(params))
     ref = task_lib.position_hold([0.0, 0.0, z0 + HOP_APEX / 2],
                                  task_lib.hop_energy(params, HOP_APEX))
     task = _task(params, ref)
     return Scenario("hop", "in-place hopping, position hold", task,
-                    sim.plant(params, task.terrain), np.asarray(state.make_state(
-                        (0.0, 0.0, z0))), duration)
+                    plants.plant(params, task.terrain), _start((0.0, 0.0, z0), start_velocity),
+                    duration)
 
 
-def hover(params: DashParams, duration: float = 8.0) -> Scenario:
+def hover(params: DashParams, duration: float = DURATIONS["hover"],
+          start_velocity=(0.0, 0.0, 0.0)) -> Scenario:
     z0 = float(dynamics.standing_height(params))
     ref = task_lib.position_hold([0.0, 0.0, CRUISE_HEIGHT], task_lib.rest_energy(params,
                                                                        CRUISE_HEIGHT))
     task = _task(params, ref)
     return Scenario("hover", f"take off and hover at {CRUISE_HEIGHT} m, position hold",
-                    task, sim.plant(params, task.terrain),
-                    np.asarray(state.make_state((0.0, 0.0, z0))), duration)
+                    task, plants.plant(params, task.terrain),
+                    _start((0.0, 0.0, z0), start_velocity), duration)
 
 
-def fly(params: DashParams, duration: float = 8.0, speed: float = 0.5) -> Scenario:
+def fly(params: DashParams, duration: float = DURATIONS["fly"], speed: float = 0.5,
+        start_velocity=(0.0, 0.0, 0.0)) -> Scenario:
     ref = task_lib.velocity_command([0.0, 0.0, CRUISE_HEIGHT], [speed, 0.0, 0.0], 60.0,
                                task_lib.rest_energy(params, CRUISE_HEIGHT, speed))
     task = _task(params, ref)
     return Scenario("fly", f"flight at {speed} m/s, {CRUISE_HEIGHT} m up", task,
-                    sim.plant(params, task.terrain),
-                    np.asarray(state.make_state((0.0, 0.0, CRUISE_HEIGHT))), duration)
+                    plants.plant(params, task.terrain),
+                    _start((0.0, 0.0, CRUISE_HEIGHT), start_velocity), duration)
 
 
-def traverse(params: DashParams, duration: float = 14.0, speed: float = 0.3,
+def traverse(params: DashParams, duration: float = DURATIONS["traverse"], speed: float = 0.3,
              obstacle_x: float = 2.0, strip_length: float = 0.3, strip_width: float = 2.4,
-             strip_height: float = 0.05) -> Scenario:
+             strip_height: float = 0.05, start_velocity=(0.0, 0.0, 0.0)) -> Scenario:
     """Hop at `speed` along x across a strip the robot may not land on (a low platform
     `strip_length` x `strip_width` x `strip_height` m centred at x = obstacle_x), too
     wide to hop around: the robot must fly over it.
 
-    The keep-out is a row of spheres (`strip_spheres`) whose centres lie 0.6 m below
-    the ground: each caps the strip with a low dome (top 0.1 m above the ground, 0.36 m
-    footprint radius), so no foothold on or next to the strip is allowed while the
-    body may pass just above its hopping apex. Spheres on the strip itself would have
-    to reach far above it to cover its ends, and a plan facing such a hill hops along
-    its side or around it instead of over it.
+    The keep-out is one rounded box buried under the strip (`strip_zone`): it caps the
+    strip with a low ridge (0.1 m above the ground), so no foothold on or next to the
+    strip is allowed while the body may pass just above its hopping apex. A zone on the
+    strip itself would have to reach far above it to cover its ends, and a plan facing
+    such a hill hops along its side or around it instead of over it.
     """
     z0 = float(dynamics.standing_height(params))
     energy = task_lib.hop_energy(params, HOP_APEX) + 0.5 * params.total_mass * speed**2
@@ -97,23 +105,33 @@ def traverse(params: DashParams, duration: float = 14.0, speed: float = 0.3,
                                energy)
     half = (strip_length / 2, strip_width / 2, strip_height / 2)
     ground = terrain.with_boxes([((obstacle_x, 0.0, strip_height / 2), half)])
-    task = _task(params, ref, strip_spheres(obstacle_x, strip_width), ground)
+    task = _task(params, ref, [strip_zone(obstacle_x, strip_length, strip_width)], ground)
     return Scenario("traverse", f"{speed} m/s across a {strip_length} x {strip_width} m "
                     f"strip at x = {obstacle_x} m that may not be landed on", task,
-                    sim.plant(params, ground), np.asarray(state.make_state(
-                        (0.0, 0.0, z0))), duration, obstacle_x)
+                    plants.plant(params, ground), _start((0.0, 0.0, z0), start_velocity),
+                    duration, obstacle_x)
 
 
-def strip_spheres(x: float, width: float, depth: float = 0.6, radius: float = 0.7,
-                  spacing: float = 0.4):
-    """Keep-out spheres [(centre, radius), ...] along y, centred `depth` below the ground
-    at x, spaced `spacing` apart over `width` (ends included)."""
-    n = int(np.ceil(width / spacing)) + 1
-    if n > OBSTACLE_SLOTS:
-        raise ValueError(f"a {width} m strip needs {n} keep-out spheres; the tasks have "
-                         f"{OBSTACLE_SLOTS} slots")
-    ys = np.linspace(-width / 2, width / 2, n)
-    return [((x, float(y), -depth), radius) for y in ys]
+STRIP_DEPTH = 0.6  # [m] the strip's keep-out box lies this far below the ground
+STRIP_RADIUS = 0.7  # [m] ... and keeps out everything within this distance of it
+STRIP_END = 0.15  # [m] the box ends this far inside each end of the strip
+
+
+def strip_zone(x: float, length: float, width: float, depth: float = STRIP_DEPTH,
+               radius: float = STRIP_RADIUS):
+    """The keep-out of a no-landing strip `length` x `width` [m] centred at x on the
+    ground: one rounded box (`task.obstacles` zone), a rectangle `depth` below the
+    ground spanning the strip's width and its length less `STRIP_END` at each end,
+    inflated by `radius`. Above the ground it is a low flat-topped ridge,
+    radius - depth = 0.1 m high, whose footprint reaches sqrt(radius^2 - depth^2) =
+    0.36 m beyond the rectangle: every foothold on the strip and within 5 cm of it is
+    inside (a test checks), while the body may pass just above its hopping apex. For
+    any length and width it is one slot."""
+    if not (length > 0 and width > 0 and radius > depth > 0):
+        raise ValueError(f"strip_zone: need length, width > 0 and radius > depth > 0, got "
+                         f"{length}, {width}, {radius}, {depth}")
+    half = (max(length / 2 - STRIP_END, 0.0), width / 2, 0.0)
+    return ((x, 0.0, -depth), radius, half)
 
 
 SCENARIOS = {"hop": hop, "hover": hover, "fly": fly, "traverse": traverse}
@@ -126,30 +144,44 @@ def phases_around(result: sim.SimResult, scenario: Scenario,
                            min_flight)
 
 
+HOP_RATE = 1.5  # [hops/s] hopping in place: 15 hops in 10 s (about 0.6 s per hop)
+TRAVERSE_HOPS = 3  # hops before and after the strip
+
+
 def check(name: str, summary: dict) -> dict:
-    """Acceptance criteria of issue 5: {criterion: (value, passed)}."""
+    """Acceptance criteria of a scenario: {criterion: (value, passed)}. Every scenario
+    must not crash (`metrics.crash`); counts scale with the run's duration."""
     s = summary
+    out = {"no crash": (s["crash_time_s"] if s["crashed"] else 0.0, not s["crashed"])}
+    tilt = s["max_tilt_deg"] if s["max_tilt_deg"] is not None else float("inf")
     if name == "hop":
-        return {"hops >= 15 in 10 s": (s["hops"], s["hops"] >= 15),
-                "tilt < 20 deg": (s["max_tilt_deg"], s["max_tilt_deg"] < 20.0),
-                "drift < 0.2 m": (s["horizontal_drift_m"], s["horizontal_drift_m"] < 0.2)}
-    if name == "hover":
+        rate = s["hops_per_s"]
+        out.update({f">= {HOP_RATE} hops/s": (rate, rate >= HOP_RATE),
+                    "tilt < 20 deg": (tilt, tilt < 20.0),
+                    "drift < 0.2 m": (s["horizontal_drift_m"],
+                                      s["horizontal_drift_m"] < 0.2)})
+    elif name == "hover":
         e = s["steady_position_error_m"]
-        return {"steady position error < 2 cm": (e, e < 0.02)}
-    if name == "fly":
+        out["steady position error < 2 cm"] = (e, e < 0.02)
+    elif name == "fly":
         e = s["steady_velocity_rms_mps"]
-        return {"velocity RMS error < 0.05 m/s": (e, e < 0.05)}
-    if name == "traverse":
-        return {"no keep-out violation": (s["keep_out_violation_m"],
-                                          s["keep_out_violation_m"] <= 0.0),
-                "flight over the obstacle": (s["flight_over_obstacle_s"],
-                                             s["flight_over_obstacle_s"] > 0.0
-                                             and s["contacts_over_obstacle"] == 0),
-                ">= 3 hops before": (s["hops_before"], s["hops_before"] >= 3),
-                ">= 3 hops after": (s["hops_after"], s["hops_after"] >= 3)}
-    raise ValueError(f"unknown scenario {name!r}")
+        out["velocity RMS error < 0.05 m/s"] = (e, e < 0.05)
+    elif name == "traverse":
+        out.update({"no keep-out violation": (s["keep_out_violation_m"],
+                                              s["keep_out_violation_m"] <= 0.0),
+                    "flight over the obstacle": (s["flight_over_obstacle_s"],
+                                                 s["flight_over_obstacle_s"] > 0.0
+                                                 and s["contacts_over_obstacle"] == 0),
+                    f">= {TRAVERSE_HOPS} hops before": (s["hops_before"],
+                                                        s["hops_before"] >= TRAVERSE_HOPS),
+                    f">= {TRAVERSE_HOPS} hops after": (s["hops_after"],
+                                                       s["hops_after"] >= TRAVERSE_HOPS)})
+    else:
+        raise ValueError(f"unknown scenario {name!r}")
+    return {k: (float(v), bool(ok)) for k, (v, ok) in out.items()}
 
 
 __all__ = ["Scenario", "SCENARIOS", "hop", "hover", "fly", "traverse", "check",
-           "phases_around", "strip_spheres", "HOP_APEX", "OBSTACLE_SLOTS",
-           "CRUISE_HEIGHT"]
+           "phases_around", "strip_zone", "STRIP_DEPTH", "STRIP_RADIUS", "STRIP_END",
+           "HOP_APEX", "HOP_RATE", "TRAVERSE_HOPS",
+           "OBSTACLE_SLOTS", "CRUISE_HEIGHT", "DURATIONS"]

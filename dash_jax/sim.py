@@ -1,19 +1,36 @@
 """Closed-loop simulation of DASH under the CI-MPC (paper, Fig. 3 architecture).
 
-Time scales: the plant is the LCP time stepper (`contact.step`) at `SimConfig.plant_dt`
-(default 5 ms); the MPC runs every `MPCConfig.dt` (0.03 s) with zero-order hold of its
-thrust; the attitude loop (`attitude.py`) runs at every plant step and turns the MPC's
-planned orientation into vane angles. With `inner_loop=False` the MPC's vane angles are
-applied directly instead.
+Time scales: the plant (`plants`: the LCP model, MuJoCo or MJX) advances in steps of
+`SimConfig.plant_dt` (default 5 ms); the MPC runs every `MPCConfig.dt` (0.03 s); the
+attitude loop (`attitude.py`) runs at every plant step on the latest command and turns
+its planned orientation into vane angles (`inner_loop=False` applies the MPC's vanes).
 
-One control tick (`tick`, jitted) is: measure (optional Gaussian noise), MPC step, then
-`substeps` plant steps, where the previous command is held for the first
-`latency_steps` of them (actuation latency), and scheduled pushes add a velocity change
-to the plant. `simulate` calls it in a Python loop, which gives progress output and
-lets a deploy script use the same controller call.
+The loop is as real as `Conditions` makes it (traced: one compilation serves every
+value, so a Monte Carlo batch can draw them per trial; `SimConfig` holds the defaults
+the CLI sets):
+- actuation latency [s]: a new command reaches the actuators this long after its tick
+  (at most one MPC tick); until then the previous one acts;
+- state delay [s]: the MPC sees the plant state this much older (motion capture and
+  estimation), rounded to plant steps, up to `SimConfig.max_state_delay`; the controller
+  is told the state's time, so a delay beyond its `max_state_age` is reported stale;
+- sensor noise (5,): Gaussian, on the tangent space, of position [m], attitude [rad],
+  velocity [m/s], body rate [rad/s] and leg compression [m]; the attitude loop sees the
+  current attitude and rate (IMU) with the same noise;
+- motor time constant [s]: first-order lag of the rotor speed towards the commanded
+  speed; the commanded speed is the controller's inversion of its thrust (controller
+  parameters) and the thrust produced is the plant's (c1, c2 of the plant);
+- servo rate limit [rad/s] of the vanes; their force uses the plant's vane gain (c4).
+The controller and the attitude loop use the task's (controller's) parameters; only the
+plant uses `Plant.params`.
+
+One control tick (`make_tick`, jitted) is: measure, MPC step, then `substeps` plant
+steps, with scheduled pushes adding a velocity change to the plant. `simulate` calls it
+in a Python loop (progress output); `make_run` scans the ticks of a whole run in one
+program for batches.
 
 The result (`SimResult`) keeps every trace a tick logs, including the plant's step
-status (an LCP failure in the plant reaches the summary); its metrics are in `metrics`.
+status and the clearance of the body's collision points (crash detection); its metrics
+are in `metrics`.
 """
 
 from __future__ import annotations
@@ -27,75 +44,146 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dash_jax import actuation, attitude, contact, dynamics, metrics, mpc, state
+from dash_jax import actuation, attitude, dynamics, metrics, mpc, plants, state
 from dash_jax import task as task_lib
-from dash_jax.params import DashParams
-from dash_jax.terrain import Terrain
+from dash_jax.plants import Plant
+
+# [s] rotor speed time constant of the ESC and the 10-inch coaxial rotors. Brushless
+# rotors of this size spin up with time constants of 20 to 50 ms under ESC speed control
+# (larger props are slower); 30 ms is the middle of that range. Not identified on DASH.
+MOTOR_TIME_CONSTANT = 0.03
+# [rad/s] vane servo slew rate: a standard digital servo turns 60 degrees in 0.1 s.
+SERVO_RATE = np.pi / 3 / 0.1
+NOISE_CHANNELS = ("position", "rotation", "velocity", "body_rate", "leg")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Conditions:
+    """Loop conditions of a run (traced; the module docstring says what each does).
+
+    actuation_latency [s] in [0, MPC dt]; state_delay [s] in [0, max_state_delay];
+    noise (5,) standard deviations (`NOISE_CHANNELS`); motor_time_constant [s] (0:
+    instant); servo_rate [rad/s] (inf: no limit).
+    """
+
+    actuation_latency: jnp.ndarray
+    state_delay: jnp.ndarray
+    noise: jnp.ndarray
+    motor_time_constant: jnp.ndarray
+    servo_rate: jnp.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
-    """Static settings (changing one recompiles).
+    """Static settings (changing one recompiles) and the default loop conditions.
 
     plant_dt [s] (must divide the MPC dt); inner_loop: attitude loop on (True) or the
-    MPC's vanes applied directly; gains of that loop; latency_steps: plant steps the
-    previous command is held after each tick; noise (4,): standard deviations of the
-    measured position [m], orientation [rad], velocity [m/s], body rate [rad/s];
-    plant_contact: the plant's time stepper.
+    MPC's vanes applied directly; gains of that loop; plant_kind: `plants.LCPPlant()`,
+    `plants.MJXPlant()` or `plants.MuJoCoPlant()`; max_state_delay [s]: the longest
+    state delay a run may ask for (the length of the state history).
+
+    Defaults of `conditions()` (the ideal loop; `MOTOR_TIME_CONSTANT` and `SERVO_RATE`
+    are the documented values of a real one): actuation_latency 0 s, state_delay 0 s,
+    noise (0, 0, 0, 0, 0), motor_time_constant 0 s (instant), servo_rate inf.
     """
 
     plant_dt: float = 0.005
     inner_loop: bool = True
     gains: attitude.AttitudeGains = attitude.AttitudeGains()
-    latency_steps: int = 0
-    noise: tuple = (0.0, 0.0, 0.0, 0.0)
-    plant_contact: contact.ContactConfig = contact.ContactConfig()
+    plant_kind: object = plants.LCPPlant()
+    max_state_delay: float = 0.05
+    actuation_latency: float = 0.0
+    state_delay: float = 0.0
+    noise: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
+    motor_time_constant: float = 0.0
+    servo_rate: float = float("inf")
+
+    def __post_init__(self):
+        if not (np.isfinite(self.plant_dt) and self.plant_dt > 0):
+            raise ValueError(f"SimConfig.plant_dt must be positive, got {self.plant_dt!r}")
+        if not self.max_state_delay >= 0:
+            raise ValueError(f"SimConfig.max_state_delay must be >= 0, got "
+                             f"{self.max_state_delay!r}")
+        if len(self.noise) != len(NOISE_CHANNELS):
+            raise ValueError(f"SimConfig.noise needs {len(NOISE_CHANNELS)} entries "
+                             f"{NOISE_CHANNELS}, got {self.noise!r}")
+        check_conditions(self.conditions(), self)
 
     def substeps(self, mpc_dt: float) -> int:
         n = int(round(mpc_dt / self.plant_dt))
         if n < 1 or abs(n * self.plant_dt - mpc_dt) > 1e-9:
             raise ValueError(f"SimConfig.plant_dt={self.plant_dt} must divide the MPC dt "
                              f"{mpc_dt}")
-        if not 0 <= self.latency_steps <= n:
-            raise ValueError(f"SimConfig.latency_steps must be in [0, {n}], got "
-                             f"{self.latency_steps}")
         return n
 
+    def delay_steps(self) -> int:
+        """Length of the state history minus one: max_state_delay in plant steps."""
+        return int(np.ceil(self.max_state_delay / self.plant_dt - 1e-9))
 
-class Plant(NamedTuple):
-    """What the plant is made of (traced): its parameters and terrain, and scheduled
-    pushes: push_times (P,) [s], push_velocity (P, 3) [m/s, world] added to the base."""
+    def conditions(self, dtype=float) -> Conditions:
+        """The default `Conditions` of this configuration."""
+        return Conditions(np.asarray(self.actuation_latency, dtype),
+                          np.asarray(self.state_delay, dtype),
+                          np.asarray(self.noise, dtype),
+                          np.asarray(self.motor_time_constant, dtype),
+                          np.asarray(self.servo_rate, dtype))
 
-    params: DashParams
-    terrain: Terrain
-    push_times: jnp.ndarray
-    push_velocity: jnp.ndarray
+
+def check_conditions(cond: Conditions, config: SimConfig, mpc_dt: float | None = None):
+    """Raise ValueError naming the field of out-of-range conditions (host side; batched
+    conditions are checked entry by entry)."""
+    def need(ok, name, rule):
+        if not np.all(ok):
+            raise ValueError(f"Conditions.{name} must be {rule}, got "
+                             f"{np.asarray(getattr(cond, name)).tolist()}")
+
+    latency = np.asarray(cond.actuation_latency)
+    need(np.isfinite(latency) & (latency >= 0), "actuation_latency", "finite and >= 0 s")
+    if mpc_dt is not None:
+        need(latency <= mpc_dt + 1e-12, "actuation_latency", f"at most one MPC tick "
+             f"({mpc_dt} s)")
+    delay = np.asarray(cond.state_delay)
+    need(np.isfinite(delay) & (delay >= 0) & (delay <= config.max_state_delay + 1e-12),
+         "state_delay", f"in [0, SimConfig.max_state_delay = {config.max_state_delay}] s")
+    noise = np.asarray(cond.noise)
+    need(np.shape(noise)[-1:] == (len(NOISE_CHANNELS),), "noise",
+         f"{len(NOISE_CHANNELS)} standard deviations {NOISE_CHANNELS}")
+    need(np.isfinite(noise) & (noise >= 0), "noise", "finite and >= 0")
+    tau = np.asarray(cond.motor_time_constant)
+    need(np.isfinite(tau) & (tau >= 0), "motor_time_constant", "finite and >= 0 s")
+    need(np.asarray(cond.servo_rate) > 0, "servo_rate", "positive (inf: no limit)")
 
 
-def plant(params: DashParams, terrain: Terrain, pushes=()) -> Plant:
-    """A plant from [(time, (dvx, dvy, dvz)), ...] pushes."""
-    times = np.array([p[0] for p in pushes] + [np.inf])
-    dv = np.array([p[1] for p in pushes] + [(0.0, 0.0, 0.0)], float)
-    return Plant(params, terrain, times, dv)
+class Actuators(NamedTuple):
+    """What the actuators are doing: motor_speed [rad/s] (equal speeds) and vanes (4,)
+    [rad] (servo positions)."""
+
+    motor_speed: jnp.ndarray
+    vanes: jnp.ndarray
 
 
 class Carry(NamedTuple):
-    x: jnp.ndarray  # plant state (15,)
+    plant: object  # the plant kind's state (x for the LCP plant)
+    history: jnp.ndarray  # [D+1, 15] plant states, newest first (state delay)
+    actuators: Actuators
     controller: mpc.ControllerState
-    command: mpc.Command  # the one being applied
+    command: mpc.Command  # the one the actuators follow
     key: jnp.ndarray
 
 
 class TickLog(NamedTuple):
-    """One tick: plant trajectory X [n, 15] after each substep, thrust [n], vanes [n, 4],
-    mode [n] (ContactMode), step status [n]; controller status, solver status,
-    iterations, cost, predicted contact [N+1]; keep-out g [n, 2K] of the plant."""
+    """One tick: plant trajectory X [n, 15] after each substep, thrust [n] (produced by
+    the plant's rotors), vanes [n, 4] (servo positions), mode [n] (foot contact), step
+    status [n], body clearance [n] [m] (plant.PlantStep); controller status, solver
+    status, iterations, cost, predicted contact [N+1]; keep-out g [n, 2K] of the plant."""
 
     X: jnp.ndarray
     thrust: jnp.ndarray
     vanes: jnp.ndarray
     mode: jnp.ndarray
     step_status: jnp.ndarray
+    body_clearance: jnp.ndarray
     status: jnp.ndarray
     solver_status: jnp.ndarray
     iterations: jnp.ndarray
@@ -106,69 +194,189 @@ class TickLog(NamedTuple):
 
 def measure(x, key, noise):
     """The measured state: x (+) d with Gaussian d (14,) of standard deviations
-    noise = (position [m], orientation [rad], velocity [m/s], body rate [rad/s]); the leg
-    is measured exactly."""
-    if not any(noise):
-        return x
-    s = state.tangent(position=noise[0], rotation=noise[1], velocity=noise[2],
-                      body_rate=noise[3])
+    noise (5,) = (position [m], rotation [rad], velocity [m/s], body rate [rad/s], leg
+    [m]); the leg rate is measured exactly. Traced noise levels are fine."""
+    noise = jnp.asarray(noise, x.dtype)
+    sigma = jnp.concatenate([jnp.full(3, noise[0]), jnp.full(3, noise[1]), noise[4:5],
+                             jnp.full(3, noise[2]), jnp.full(3, noise[3]),
+                             jnp.zeros(1, x.dtype)])
     e = jax.random.normal(key, (state.NDX,), x.dtype)
-    return state.retract(x, jnp.asarray(s, x.dtype) * e)
+    return state.retract(x, sigma * e)
+
+
+def _first_order(current, target, time_constant, dt):
+    """One step of a first-order lag (exact for a constant target); instant when the
+    time constant is 0."""
+    a = jnp.where(time_constant > 0, -jnp.expm1(-dt / jnp.maximum(time_constant, 1e-12)),
+                  1.0)
+    return current + a * (target - current)
+
+
+def actuate(task: task_lib.Task, pl: Plant, cond: Conditions, act: Actuators,
+            cmd: mpc.Command, x_imu, config: SimConfig):
+    """One plant step of the actuators. The attitude loop (controller's parameters) turns
+    the command and the IMU's attitude and rate into vane targets; the rotors lag the
+    speed the controller commands and the servos slew at most servo_rate. Returns
+    (u applied (5,) = [T_p produced by the plant's rotors, vanes], new Actuators)."""
+    ctrl = task.params
+    dt = config.plant_dt
+    if config.inner_loop:
+        ff = actuation.thrust_wrench(ctrl, cmd.thrust, cmd.vane_angles).moment
+        target = attitude.vane_angles(ctrl, cmd.thrust, state.quaternion(x_imu),
+                                      state.body_rate(x_imu), cmd.orientation,
+                                      cmd.angular_velocity, config.gains, feedforward=ff)
+    else:
+        target = cmd.vane_angles
+    speed_cmd = actuation.motor_command(ctrl, cmd.thrust).motor_speeds[0]
+    speed = _first_order(act.motor_speed, speed_cmd, cond.motor_time_constant, dt)
+    step = jnp.clip(target - act.vanes, -cond.servo_rate * dt, cond.servo_rate * dt)
+    vanes = act.vanes + step
+    thrust = actuation.propeller_thrust(pl.params, jnp.stack([speed, speed]))
+    return jnp.concatenate([thrust[None], vanes]), Actuators(speed, vanes)
+
+
+def _delayed(history, cond: Conditions, config: SimConfig):
+    """(state, its age [s]) from the history [D+1, 15], newest first."""
+    k = jnp.clip(jnp.round(cond.state_delay / config.plant_dt).astype(jnp.int32), 0,
+                 history.shape[0] - 1)
+    return history[k], k * config.plant_dt
 
 
 def make_tick(controller: mpc.Controller, config: SimConfig):
-    """tick(plant, task, carry, t) -> (carry, TickLog); pure, jit it once per config."""
+    """tick(plant, task, cond, carry, t) -> (carry, TickLog); pure, jit it once per
+    configuration (for a plant kind that is jittable)."""
     n = config.substeps(controller.config.dt)
     pdt = config.plant_dt
+    kind = config.plant_kind
 
-    def substep(pl: Plant, carry_x, inputs):
-        x = carry_x
+    def substep(pl: Plant, task, cond, carry, inputs):
+        pstate, history, act, key = carry
         cmd, t = inputs
-        params = pl.params
-        if config.inner_loop:
-            ff = actuation.thrust_wrench(params, cmd.thrust, cmd.vane_angles).moment
-            vanes = attitude.vane_angles(params, cmd.thrust, state.quaternion(x),
-                                         state.body_rate(x), cmd.orientation,
-                                         cmd.angular_velocity, config.gains, feedforward=ff)
-        else:
-            vanes = cmd.vane_angles
-        u = jnp.concatenate([cmd.thrust[None], vanes])
-        x_next, info = contact.actuated_step(params, x, u, pdt, pl.terrain,
-                                             config.plant_contact)
-        due = (pl.push_times >= t) & (pl.push_times < t + pdt)
-        push = jnp.sum(jnp.where(due[:, None], pl.push_velocity, 0.0), axis=0)
-        x_next = state.replace(x_next, velocity=state.velocity(x_next) + push)
-        return x_next, (x_next, cmd.thrust, vanes, info.mode, info.status)
+        key, sub = jax.random.split(key)
+        x = kind.observe(pstate)
+        u, act = actuate(task, pl, cond, act, cmd, measure(x, sub, cond.noise), config)
+        pstate, out = kind.step(pl, pstate, u, pdt)
+        pstate = kind.add_velocity(pstate, plants.pushes_due(pl, t, pdt))
+        x_next = kind.observe(pstate)
+        history = jnp.concatenate([x_next[None], history[:-1]], axis=0)
+        return (pstate, history, act, key), (x_next, u[0], u[1:], out.mode, out.status,
+                                              out.body_clearance)
 
-    def tick(pl: Plant, task: task_lib.Task, carry: Carry, t):
-        key, sub = jax.random.split(carry.key)
-        y = measure(carry.x, sub, config.noise)
-        command, cstate, info = controller.step(task, y, t, carry.controller)
-        hold = jnp.arange(n) < config.latency_steps
+    def tick(pl: Plant, task: task_lib.Task, cond: Conditions, carry: Carry, t):
+        key, sub, inner = jax.random.split(carry.key, 3)
+        x_seen, age = _delayed(carry.history, cond, config)
+        y = measure(x_seen, sub, cond.noise)
+        command, cstate, info = controller.step(task, y, t, carry.controller, t - age)
+        times = t + pdt * jnp.arange(n, dtype=carry.history.dtype)
+        hold = times - t < cond.actuation_latency - 1e-9
         cmds = jax.tree.map(lambda old, new: jnp.where(
             hold.reshape((n,) + (1,) * old.ndim), old[None], new[None]), carry.command,
             command)
-        times = t + pdt * jnp.arange(n, dtype=carry.x.dtype)
-        x, (X, thrust, vanes, mode, sstat) = jax.lax.scan(
-            lambda xc, inp: substep(pl, xc, inp), carry.x, (cmds, times))
+        (pstate, history, act, _), (X, thrust, vanes, mode, sstat, clear) = jax.lax.scan(
+            lambda c, inp: substep(pl, task, cond, c, inp),
+            (carry.plant, carry.history, carry.actuators, inner), (cmds, times))
         # the plant's clearance: its own geometry (parameters), the task's obstacles
         g = jax.vmap(lambda xk: task_lib.keep_out(pl.params, task.obstacles, xk))(X)
-        log = TickLog(X, thrust, vanes, mode, sstat, info.status, info.solver_status,
+        log = TickLog(X, thrust, vanes, mode, sstat, clear, info.status, info.solver_status,
                       info.iterations, info.cost, info.contact, g)
-        return Carry(x, cstate, command, key), log
+        return Carry(pstate, history, act, cstate, command, key), log
 
     return tick
+
+
+def make_host_tick(controller: mpc.Controller, config: SimConfig):
+    """The tick of `make_tick` for a plant kind that runs on the host (MuJoCo C): the
+    controller, the actuators and the measurement are jitted, the plant steps run in a
+    Python loop between them. Same arguments, same carry, same TickLog."""
+    n = config.substeps(controller.config.dt)
+    pdt = config.plant_dt
+    kind = config.plant_kind
+
+    @jax.jit
+    def control(task, cond, carry: Carry, t):
+        key, sub, inner = jax.random.split(carry.key, 3)
+        x_seen, age = _delayed(carry.history, cond, config)
+        y = measure(x_seen, sub, cond.noise)
+        command, cstate, info = controller.step(task, y, t, carry.controller, t - age)
+        return command, cstate, info, key, inner
+
+    @jax.jit
+    def actuators(task, pl, cond, act, cmd, x, key):
+        key, sub = jax.random.split(key)
+        u, act = actuate(task, pl, cond, act, cmd, measure(x, sub, cond.noise), config)
+        return u, act, key
+
+    keep_out = jax.jit(jax.vmap(task_lib.keep_out, in_axes=(None, None, 0)))
+
+    def tick(pl: Plant, task: task_lib.Task, cond: Conditions, carry: Carry, t):
+        t = float(t)
+        command, cstate, info, key, inner = control(task, cond, carry, t)
+        pstate, act, history = carry.plant, carry.actuators, np.asarray(carry.history)
+        rows = []
+        for i in range(n):
+            ti = t + i * pdt
+            cmd = carry.command if i * pdt < float(cond.actuation_latency) - 1e-9 else command
+            u, act, inner = actuators(task, pl, cond, act, cmd, kind.observe(pstate), inner)
+            pstate, out = kind.step(pl, pstate, np.asarray(u), pdt)
+            pstate = kind.add_velocity(pstate, np.asarray(plants.pushes_due(pl, ti, pdt)))
+            x_next = np.asarray(kind.observe(pstate))
+            history = np.concatenate([x_next[None], history[:-1]], axis=0)
+            rows.append((x_next, float(u[0]), np.asarray(u[1:]), int(out.mode),
+                         int(out.status), float(out.body_clearance)))
+        X, thrust, vanes, mode, sstat, clear = (np.asarray(c) for c in zip(*rows,
+                                                                          strict=True))
+        log = TickLog(X, thrust, vanes, mode, sstat, clear, info.status, info.solver_status,
+                      info.iterations, info.cost, info.contact,
+                      keep_out(pl.params, task.obstacles, jnp.asarray(X)))
+        return Carry(pstate, jnp.asarray(history), act, cstate, command, key), log
+
+    return tick
+
+
+def prepare(config: SimConfig, pl: Plant) -> Plant:
+    """The plant with what its kind needs built on the host (the MJX model); the LCP
+    plant needs nothing."""
+    prep = getattr(config.plant_kind, "prepare", None)
+    return pl if prep is None else prep(pl)
+
+
+def initial_carry(controller: mpc.Controller, config: SimConfig, task: task_lib.Task,
+                  pl: Plant, x0, seed=0) -> Carry:
+    """The loop's state at t = 0: the plant at x0 (also its whole state history), the
+    actuators at the controller's first command, a cold controller."""
+    x0 = jnp.asarray(x0)
+    cstate = controller.init(task, x0)
+    command = controller.command(task.params, cstate.X, cstate.U)
+    act = Actuators(command.motor_speeds[0], command.vane_angles)
+    history = jnp.tile(x0[None], (config.delay_steps() + 1, 1))
+    key = seed if not isinstance(seed, int) else jax.random.PRNGKey(seed)
+    return Carry(config.plant_kind.init(pl, x0), history, act, cstate, command, key)
+
+
+def make_run(controller: mpc.Controller, config: SimConfig, ticks: int):
+    """run(plant, task, cond, carry) -> (carry, TickLog stacked over `ticks`): a whole
+    closed-loop run as one `lax.scan` (jit and vmap it for batches)."""
+    tick = make_tick(controller, config)
+    dt = controller.config.dt
+
+    def run(pl, task, cond, carry):
+        def body(c, i):
+            return tick(pl, task, cond, c, i * jnp.asarray(dt, c.history.dtype))
+        return jax.lax.scan(body, carry, jnp.arange(ticks))
+
+    return run
 
 
 @dataclasses.dataclass(frozen=True)
 class SimResult:
     """Host-side record (numpy). t [T] plant times [s]; X [T, 15]; thrust [T] [N];
-    vanes [T, 4]; mode [T] (ContactMode); step_status [T] (contact.StepStatus of each
-    plant step); energy [T] [J]; reference [T, 3] position [m] and reference_velocity
-    [T, 3]; tick arrays [M]: status, solver_status, iterations, cost, solve_time [s]
-    (wall, per tick), predicted_contact [M, N+1] (the plan's contact at each knot);
-    keep_out [T, 2K] (g <= 0 wanted, plant geometry);
-    obstacles (K, 4) active spheres [cx, cy, cz, radius]; thrust_min [N]."""
+    vanes [T, 4]; mode [T] (foot contact); step_status [T] (contact.StepStatus of each
+    plant step); body_clearance [T] [m] (the body's collision points to the terrain);
+    energy [T] [J]; reference [T, 3] position [m] and reference_velocity [T, 3]; tick
+    arrays [M]: status, solver_status, iterations, cost, solve_time [s] (wall, per
+    tick; NaN for a batched run), predicted_contact [M, N+1] (the plan's contact at
+    each knot); keep_out [T, 2K] (g <= 0 wanted, plant geometry); obstacles (K, 4)
+    active zones [cx, cy, cz, radius, hx, hy, hz]; thrust_min [N]."""
 
     t: np.ndarray
     X: np.ndarray
@@ -176,6 +384,7 @@ class SimResult:
     vanes: np.ndarray
     mode: np.ndarray
     step_status: np.ndarray
+    body_clearance: np.ndarray
     energy: np.ndarray
     reference: np.ndarray
     reference_velocity: np.ndarray
@@ -210,53 +419,71 @@ class SimResult:
 
 def simulate(controller: mpc.Controller, task: task_lib.Task, pl: Plant, x0, duration: float,
              config: SimConfig = SimConfig(), seed: int = 0, progress=None,
-             tick_fn=None) -> SimResult:
+             tick_fn=None, conditions: Conditions | None = None) -> SimResult:
     """Run the closed loop for `duration` [s] from x0 (15,).
 
     progress(i, ticks, log) is called after each tick (for a progress bar); tick_fn: a
-    jitted `make_tick(controller, config)` to reuse one compilation across runs.
+    jitted `make_tick(controller, config)` to reuse one compilation across runs;
+    conditions: the loop conditions (default `config.conditions()`).
     """
     controller.validate(task, x0)
     pl.params.validate()
-    config.substeps(controller.config.dt)  # validates plant_dt and latency
+    config.substeps(controller.config.dt)
+    cond = config.conditions() if conditions is None else conditions
+    check_conditions(cond, config, controller.config.dt)
     ticks = int(round(duration / controller.config.dt))
     if ticks < 1:
         raise ValueError(f"duration must cover at least one MPC tick, got {duration}")
-    tick = tick_fn if tick_fn is not None else jax.jit(make_tick(controller, config))
+    if tick_fn is None:
+        tick_fn = (jax.jit(make_tick(controller, config)) if config.plant_kind.jittable
+                   else make_host_tick(controller, config))
+    pl = prepare(config, pl)
     x0 = jnp.asarray(x0)
-    cstate = controller.init(task, x0)
-    command = controller.command(task.params, cstate.X, cstate.U)
-    carry = Carry(x0, cstate, command, jax.random.PRNGKey(seed))
+    cond = jax.tree.map(lambda a: jnp.asarray(a, x0.dtype), cond)
+    carry = initial_carry(controller, config, task, pl, x0, seed)
     logs, times = [], []
     for i in range(ticks):
         start = time.perf_counter()
-        carry, log = tick(pl, task, carry, jnp.asarray(i * controller.config.dt, x0.dtype))
+        carry, log = tick_fn(pl, task, cond, carry,
+                             jnp.asarray(i * controller.config.dt, x0.dtype))
         log = jax.device_get(log)
         times.append(time.perf_counter() - start)
         logs.append(log)
         if progress is not None:
             progress(i, ticks, log)
     stack = jax.tree.map(lambda *a: np.stack(a), *logs)
+    return result_from_logs(stack, task, pl, config, controller.config.dt,
+                            np.asarray(times))
+
+
+def result_from_logs(stack: TickLog, task: task_lib.Task, pl: Plant, config: SimConfig,
+                     mpc_dt: float, solve_time=None) -> SimResult:
+    """A `SimResult` from tick logs stacked over M ticks (host side)."""
+    stack = jax.tree.map(np.asarray, stack)
     X = stack.X.reshape(-1, state.NX)
     t = (np.arange(X.shape[0]) + 1) * config.plant_dt
     energy = np.asarray(jax.vmap(lambda x: dynamics.mechanical_energy(
         pl.params, *state.split(x)))(X))
     ref = jax.vmap(lambda tt: task_lib.reference_position(task.reference, tt))(jnp.asarray(t))
     obs = np.concatenate([np.asarray(task.obstacles.center),
-                          np.asarray(task.obstacles.radius)[:, None]], axis=1)
+                          np.asarray(task.obstacles.radius)[:, None],
+                          np.asarray(task.obstacles.half_size)], axis=1)
     obs = obs[np.asarray(task.obstacles.active) > 0]
+    ticks = stack.status.shape[0]
     return SimResult(
         t=t, X=X, thrust=stack.thrust.reshape(-1), vanes=stack.vanes.reshape(-1, 4),
         mode=stack.mode.reshape(-1), step_status=stack.step_status.reshape(-1),
+        body_clearance=stack.body_clearance.reshape(-1),
         energy=energy, reference=np.asarray(ref[0]),
         reference_velocity=np.asarray(ref[1]), status=stack.status,
         solver_status=stack.solver_status, iterations=stack.iterations, cost=stack.cost,
-        solve_time=np.asarray(times), predicted_contact=stack.predicted_contact,
-        keep_out=stack.keep_out.reshape(X.shape[0], -1),
-        obstacles=obs,
-        thrust_min=float(pl.params.thrust_min), plant_dt=config.plant_dt,
-        mpc_dt=controller.config.dt)
+        solve_time=np.full(ticks, np.nan) if solve_time is None else solve_time,
+        predicted_contact=stack.predicted_contact,
+        keep_out=stack.keep_out.reshape(X.shape[0], -1), obstacles=obs,
+        thrust_min=float(pl.params.thrust_min), plant_dt=config.plant_dt, mpc_dt=mpc_dt)
 
 
-__all__ = ["SimConfig", "Plant", "plant", "Carry", "TickLog", "SimResult", "simulate",
-           "make_tick", "measure"]
+__all__ = ["SimConfig", "Conditions", "check_conditions", "Actuators", "Carry", "TickLog",
+           "SimResult", "simulate", "result_from_logs", "make_tick", "make_run",
+           "make_host_tick", "initial_carry", "prepare", "measure", "actuate",
+           "MOTOR_TIME_CONSTANT", "SERVO_RATE", "NOISE_CHANNELS"]

@@ -8,8 +8,10 @@ traced (changing a value does not recompile):
 - `Reference`: a piecewise-linear position path with a yaw and an energy target E_ref
   (`position_hold`, `velocity_command`, `waypoints`; `rest_energy` and `hop_energy` give
   the energy targets of hovering and hopping);
-- `Obstacles`: spherical keep-out zones ||p_frame(x) - c_j|| >= alpha_j on the body
-  origin and the foot (`keep_out`), in a static number of slots;
+- `Obstacles`: keep-out zones on the body origin and the foot (`keep_out`), in a static
+  number of slots: each is the set of points within alpha_j of an axis-aligned box
+  [c_j - h_j, c_j + h_j] (h_j = 0: the paper's sphere ||p - c_j|| >= alpha_j; h_j along
+  one axis: a capsule), so one zone covers a strip of any length;
 - the terrain the model sees, and the physical parameters.
 
 `Task.validate()` checks every field outside jit, with a ValueError naming it; `finite`
@@ -167,42 +169,50 @@ def hop_energy(params: DashParams, apex: float, ground: float = 0.0):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Obstacles:
-    """Spherical keep-out zones: center (K, 3) [m, world], radius (K,) [m] (alpha),
-    active (K,) 1.0 / 0.0. K is static."""
+    """Keep-out zones: center (K, 3) [m, world], radius (K,) [m] (alpha), half_size
+    (K, 3) [m] of the box the zone rounds (zeros: a sphere), active (K,) 1.0 / 0.0.
+    K is static."""
 
     center: jnp.ndarray
     radius: jnp.ndarray
+    half_size: jnp.ndarray
     active: jnp.ndarray
 
 
-def obstacles(spheres=(), slots: int = 2) -> Obstacles:
-    """Obstacles from [(center (3,), radius), ...] in `slots` static slots."""
-    if len(spheres) > slots:
-        raise ValueError(f"{len(spheres)} obstacles do not fit in {slots} slots")
+def obstacles(zones=(), slots: int = 2) -> Obstacles:
+    """Obstacles from [(center (3,), radius), ...] (spheres) or [(center, radius,
+    half_size (3,)), ...] (rounded boxes) in `slots` static slots."""
+    if len(zones) > slots:
+        raise ValueError(f"{len(zones)} obstacles do not fit in {slots} slots")
     center = np.zeros((slots, 3))
     radius = np.ones(slots)
+    half = np.zeros((slots, 3))
     active = np.zeros(slots)
-    for i, (c, r) in enumerate(spheres):
-        c = np.asarray(c, float)
+    for i, zone in enumerate(zones):
+        c, r = np.asarray(zone[0], float), zone[1]
+        h = np.asarray(zone[2] if len(zone) > 2 else np.zeros(3), float)
         if c.shape != (3,) or not np.all(np.isfinite(c)):
             raise ValueError(f"obstacle {i}: centre must be 3 finite numbers, got {c!r}")
         if not (np.isfinite(r) and r > 0):
             raise ValueError(f"obstacle {i}: radius must be positive, got {r!r}")
-        center[i] = c
-        radius[i] = float(r)
-        active[i] = 1.0
-    return Obstacles(center, radius, active)
+        if h.shape != (3,) or not np.all(np.isfinite(h) & (h >= 0)):
+            raise ValueError(f"obstacle {i}: half_size must be 3 numbers >= 0, got {h!r}")
+        center[i], radius[i], half[i], active[i] = c, float(r), h, 1.0
+    return Obstacles(center, radius, half, active)
 
 
 KEEP_OUT_FRAMES = ("body origin", "foot")
 
 
 def keep_out(params: DashParams, obstacles: Obstacles, x):
-    """g (2K,) <= 0 wanted: alpha_j - ||p - c_j|| for the body origin (first K) and the
-    foot (last K) (-1 for inactive slots). Smooth at the centre."""
+    """g (2K,) <= 0 wanted: alpha_j - dist(p, box_j) for the body origin (first K) and
+    the foot (last K) (-1 for inactive slots), dist the distance to the box
+    [c_j - h_j, c_j + h_j] (to c_j for a sphere). Continuously differentiable; smooth at
+    the centre."""
     q, _ = state.split(x)
     frames = jnp.stack([state.position(x), dynamics.foot_position(params, q)])  # (2, 3)
     d = frames[:, None, :] - obstacles.center[None]  # (2, K, 3)
+    d = jnp.maximum(jnp.abs(d) - obstacles.half_size[None], 0.0)
     dist = jnp.sqrt(jnp.sum(d**2, axis=-1) + 1e-12)
     g = obstacles.radius[None] - dist
     return jnp.where(obstacles.active[None] > 0, g, -1.0).reshape(-1)
@@ -247,14 +257,19 @@ class Task:
                                  f"{value.tolist()}")
         obs = self.obstacles
         k = np.shape(obs.radius)
-        if len(k) != 1 or np.shape(obs.center) != (k[0], 3) or np.shape(obs.active) != k:
-            raise ValueError(f"Obstacles: center (K, 3), radius (K,), active (K,) expected, "
-                             f"got {np.shape(obs.center)}, {k}, {np.shape(obs.active)}")
+        if len(k) != 1 or np.shape(obs.center) != (k[0], 3) or np.shape(
+                obs.half_size) != (k[0], 3) or np.shape(obs.active) != k:
+            raise ValueError(f"Obstacles: center (K, 3), radius (K,), half_size (K, 3), "
+                             f"active (K,) expected, got {np.shape(obs.center)}, {k}, "
+                             f"{np.shape(obs.half_size)}, {np.shape(obs.active)}")
         if not _finite_host(obs):
             raise ValueError(f"Obstacles: every entry must be finite, got centres "
                              f"{np.asarray(obs.center).tolist()} and radii "
                              f"{np.asarray(obs.radius).tolist()}")
         active = np.asarray(obs.active) > 0
+        if np.any(np.asarray(obs.half_size) < 0):
+            raise ValueError(f"Obstacles.half_size must be >= 0, got "
+                             f"{np.asarray(obs.half_size).tolist()}")
         if np.any(np.asarray(obs.radius)[active] <= 0):
             raise ValueError(f"Obstacles.radius must be positive where active, got "
                              f"{np.asarray(obs.radius).tolist()}")

@@ -68,6 +68,7 @@ class _Result:
         self.plant_dt, self.mpc_dt = 0.005, 0.03
         self.mode = np.zeros(T, int)
         self.step_status = np.zeros(T, int)
+        self.body_clearance = np.full(T, 0.8)
         self.energy = np.ones(T)
         self.reference = self.X[:, :3].copy()
         self.reference_velocity = np.zeros((T, 3))
@@ -91,3 +92,24 @@ def test_summary_reports_plant_failures_and_controller_status():
     assert abs(s["keep_out_violation_m"] - 0.01) < 1e-12
     assert abs(s["injected_effort_Ns"] - 2.0 * 2.0) < 1e-9  # 2 N over 2 s
     assert s["hops"] == 0 and s["max_tilt_deg"] == 0.0
+    assert not s["crashed"] and s["crash_time_s"] is None
+
+
+def test_crash_is_the_first_of_tilt_body_contact_or_nan():
+    r = _Result()
+    assert not metrics.crash(r.X, r.body_clearance, 0.005)["crashed"]
+    X = r.X.copy()
+    X[100:, state.QUATERNION] = [np.cos(0.6), np.sin(0.6), 0, 0]  # 68.8 degrees
+    c = metrics.crash(X, r.body_clearance, 0.005)
+    assert c == {"crashed": True, "crash_time_s": 101 * 0.005, "crash_reason": "tilt"}
+    X[100:, state.QUATERNION] = [np.cos(0.5), np.sin(0.5), 0, 0]  # 57.3: not yet
+    assert not metrics.crash(X, r.body_clearance, 0.005)["crashed"]
+    clearance = r.body_clearance.copy()
+    clearance[50] = -0.001  # the duct touches the ground
+    assert metrics.crash(X, clearance, 0.005)["crash_reason"] == "body contact"
+    X[20, 0] = np.nan
+    c = metrics.crash(X, clearance, 0.005)
+    assert c["crash_reason"] == "non-finite state" and c["crash_time_s"] == 21 * 0.005
+    r.X, r.body_clearance = X, clearance
+    s = metrics.summarize(r)
+    assert s["crashed"] and s["crash_reason"] == "non-finite state"

@@ -222,3 +222,39 @@ def test_mjcf_rejects_bad_options(params):
         mjx_model.make_mjcf(params, timestep=-1.0)
     with pytest.raises(ValueError, match="body_mass"):
         mjx_model.make_mjcf(dataclasses.replace(params, body_mass=-3.0))
+
+
+def test_mjcf_terrain_boxes_and_body_geoms(params):
+    """Defaults keep the three geoms of the cross-checks; terrain= adds the plane at the
+    ground height and one box geom per active box; body_collision= adds the duct-wall
+    capsules and the top sphere, which collide with the terrain only; MJX accepts the
+    result (mjx.put_model rejects geom pairs it has no collision function for)."""
+    from mujoco import mjx
+
+    from dash_jax import terrain
+
+    default = mjx_model.load_model(params)
+    assert [default.geom(i).name for i in range(default.ngeom)] == ["ground", "duct", "foot"]
+
+    world = terrain.with_boxes([((1.0, 0.5, 0.2), (0.3, 0.2, 0.1)),
+                                ((-2.0, 0.0, 0.1), (0.5, 0.5, 0.1))], height=0.05)
+    world = dataclasses.replace(world, box_active=np.array([1.0, 0.0]))
+    model = mjx_model.load_model(params, terrain=world, body_collision=True)
+    np.testing.assert_array_equal(model.geom("ground").pos, [0, 0, 0.05])
+    boxes = [i for i in range(model.ngeom) if model.geom_type[i] == mujoco.mjtGeom.mjGEOM_BOX]
+    assert len(boxes) == 1  # the inactive slot is left out
+    np.testing.assert_allclose(model.geom_pos[boxes[0]], [1.0, 0.5, 0.2])
+    np.testing.assert_allclose(model.geom_size[boxes[0]], [0.3, 0.2, 0.1])
+    base = model.body("base").id
+    body = [i for i in range(model.ngeom)
+            if model.geom_bodyid[i] == base and model.geom_contype[i]]
+    capsules = [i for i in body if model.geom_type[i] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+    assert len(capsules) == mjx_model.RIM_POINTS and len(body) == mjx_model.RIM_POINTS + 1
+    np.testing.assert_allclose(model.geom_friction[body, 0], params.friction)
+    # robot geoms never collide with each other, terrain geoms neither
+    robot = body + [model.geom("foot").id]
+    for i in robot:
+        for j in robot:
+            assert not (model.geom_contype[i] & model.geom_conaffinity[j])
+    assert model.geom_contype[boxes[0]] & model.geom_conaffinity[model.geom("foot").id]
+    mjx.put_model(model)

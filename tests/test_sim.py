@@ -4,11 +4,15 @@ One controller and one compiled tick serve every scenario (same shapes), so the 
 compiles the closed loop once.
 """
 
+import dataclasses
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dash_jax import metrics, mpc, scenarios, sim, state
+from dash_jax import metrics, mpc, plants, quat, scenarios, sim, state
+from dash_jax import task as task_lib
 
 
 @pytest.fixture(scope="module")
@@ -63,16 +67,17 @@ def test_hopping_costs_less_than_a_quarter_of_hovering(runs):
 
 
 def test_push_noise_and_latency_are_survived(params, loop):
-    """Hover with measurement noise, one plant step of latency and a 0.5 m/s push at
-    1 s: back within 5 cm 4 s later, upright, with a finite command throughout."""
-    controller, _, _ = loop
-    config = sim.SimConfig(latency_steps=1, noise=(0.002, 0.002, 0.01, 0.01))
-    tick = jax.jit(sim.make_tick(controller, config))
+    """Hover with measurement noise, 5 ms of actuation latency and a 0.5 m/s push at
+    1 s: back within 5 cm 4 s later, upright, with a finite command throughout. The
+    loop conditions are traced: the shared compiled tick serves them."""
+    controller, config, tick = loop
+    cond = dataclasses.replace(config.conditions(), actuation_latency=np.asarray(0.005),
+                               noise=np.array([0.002, 0.002, 0.01, 0.01, 0.0]))
     sc = scenarios.hover(params, duration=5.0)
     z = scenarios.CRUISE_HEIGHT
-    pl = sim.plant(params, sc.plant.terrain, [(1.0, (0.5, 0.0, 0.0))])
+    pl = plants.plant(params, sc.plant.terrain, [(1.0, (0.5, 0.0, 0.0))])
     res = sim.simulate(controller, sc.task, pl, state.make_state((0.0, 0.0, z)),
-                       5.0, config, tick_fn=tick)
+                       5.0, config, tick_fn=tick, conditions=cond)
     s = metrics.summarize(res)
     pushed = res.t > 1.0
     assert np.max(state.velocity(res.X[pushed])[:, 0]) > 0.4  # the push happened
@@ -96,7 +101,7 @@ def test_plant_failure_reaches_the_summary(params, loop):
     NaN measurement with its fallback, never a NaN command."""
     controller, config, tick = loop
     sc = scenarios.hover(params, duration=0.6)
-    pl = sim.plant(params, sc.plant.terrain, [(0.3, (np.nan, 0.0, 0.0))])
+    pl = plants.plant(params, sc.plant.terrain, [(0.3, (np.nan, 0.0, 0.0))])
     res = sim.simulate(controller, sc.task, pl, sc.x0, sc.duration, config, tick_fn=tick)
     s = metrics.summarize(res)
     assert res.step_status.shape == res.mode.shape
@@ -106,9 +111,117 @@ def test_plant_failure_reaches_the_summary(params, loop):
     assert np.all(np.isfinite(res.thrust)) and np.all(np.isfinite(res.vanes))
 
 
-def test_bad_plant_step_rejected():
+def test_bad_loop_settings_rejected(params, loop):
     with pytest.raises(ValueError, match="plant_dt"):
         sim.SimConfig(plant_dt=0.007).substeps(0.03)
+    with pytest.raises(ValueError, match="noise"):
+        sim.SimConfig(noise=(0.0,) * 4)
+    with pytest.raises(ValueError, match="state_delay"):
+        sim.SimConfig(state_delay=0.2)
+    controller, config, tick = loop
+    sc = scenarios.hover(params, duration=0.03)
+    late = dataclasses.replace(config.conditions(), actuation_latency=np.asarray(0.05))
+    with pytest.raises(ValueError, match="actuation_latency"):
+        sim.simulate(controller, sc.task, sc.plant, sc.x0, 0.03, config, tick_fn=tick,
+                     conditions=late)
+
+
+def _short_run(params, loop, cond, duration=0.3, x0=None, name="hover"):
+    controller, config, tick = loop
+    sc = scenarios.SCENARIOS[name](params, duration=duration)
+    x0 = sc.x0 if x0 is None else x0
+    return sim.simulate(controller, sc.task, sc.plant, x0, duration, config,
+                        tick_fn=tick, conditions=cond)
+
+
+def test_actuation_latency_holds_the_previous_command(params, loop):
+    """With 10 ms (two plant steps) of latency the first two steps of every tick apply
+    the previous tick's thrust; without it each tick's thrust is constant over the
+    tick (zero-order hold, instant rotors)."""
+    _, config, _ = loop
+    n = 6
+    res0 = _short_run(params, loop, config.conditions())
+    T0 = res0.thrust.reshape(-1, n)
+    np.testing.assert_array_equal(T0, np.repeat(T0[:, :1], n, axis=1))
+    cond = dataclasses.replace(config.conditions(), actuation_latency=np.asarray(0.01))
+    T = _short_run(params, loop, cond).thrust.reshape(-1, n)
+    np.testing.assert_array_equal(T[1:, 0], T[:-1, -1])
+    np.testing.assert_array_equal(T[1:, 1], T[:-1, -1])
+    assert np.any(T[1:, 2] != T[1:, 1])  # the new command arrives at the third step
+
+
+def test_state_history_feeds_the_delay(params, loop):
+    """The carry's history holds the last plant states, newest first, at plant steps;
+    the tick reads the state `state_delay` old from it."""
+    controller, config, tick = loop
+    sc = scenarios.hover(params)
+    cond = jax.tree.map(jnp.asarray, config.conditions())
+    carry = sim.initial_carry(controller, config, sc.task, sc.plant, sc.x0)
+    assert carry.history.shape == (config.delay_steps() + 1, state.NX)
+    logs = []
+    for i in range(3):
+        carry, log = tick(sc.plant, sc.task, cond, carry, 0.03 * i)
+        logs.append(np.asarray(log.X))
+    X = np.concatenate(logs)
+    np.testing.assert_array_equal(np.asarray(carry.history),
+                                  X[::-1][:config.delay_steps() + 1])
+    assert config.delay_steps() == 10  # 50 ms at 5 ms
+
+
+def test_noise_has_the_requested_levels():
+    """Each channel's measurement error has the standard deviation asked for."""
+    sigma = np.array([0.001, 0.01, 0.02, 0.03, 0.002])
+    x = state.make_state((0.0, 0.0, 1.0))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    Y = jax.vmap(lambda k: sim.measure(x, k, sigma))(keys)
+    D = np.asarray(jax.vmap(lambda y: state.difference(y, x))(Y))
+    std = D.std(axis=0)
+    expected = state.tangent(position=sigma[0], rotation=sigma[1], velocity=sigma[2],
+                             body_rate=sigma[3], leg=sigma[4])
+    np.testing.assert_allclose(std, expected, rtol=0.06)
+
+
+def test_actuators_lag_and_slew_with_the_plants_coefficients(params):
+    """Rotors follow the commanded speed with the first-order lag, the thrust is the
+    plant's (c1, c2), and the vanes move at most servo_rate dt per step; the speed
+    command and the attitude loop use the controller's parameters."""
+    config = sim.SimConfig(inner_loop=False)
+    plant_params = dataclasses.replace(params, c1=params.c1 * 1.1, c2=params.c2 * 1.1)
+    pl = plants.plant(plant_params, scenarios.hover(params).plant.terrain)
+    task = scenarios.hover(params).task
+    cond = sim.Conditions(np.asarray(0.0), np.asarray(0.0), np.zeros(5), np.asarray(0.03),
+                          np.asarray(10.0))
+    weight = float(params.total_mass * params.gravity)
+    cmd = mpc.Command(jnp.asarray(weight), jnp.full(4, 0.2), jnp.zeros(2), jnp.zeros(2),
+                      jnp.array([1.0, 0, 0, 0]), jnp.zeros(3))
+    act = sim.Actuators(jnp.asarray(0.0), jnp.zeros(4))
+    target = float(np.sqrt(weight / params.thrust_coefficient))
+    speeds, vanes = [], []
+    for _ in range(12):
+        u, act = sim.actuate(task, pl, cond, act, cmd, state.make_state(), config)
+        speeds.append(float(act.motor_speed))
+        vanes.append(np.asarray(act.vanes))
+    t = 0.005 * np.arange(1, 13)
+    np.testing.assert_allclose(speeds, target * (1 - np.exp(-t / 0.03)), rtol=1e-12)
+    assert float(u[0]) == pytest.approx(1.1 * float(params.thrust_coefficient)
+                                        * speeds[-1] ** 2, rel=1e-12)
+    np.testing.assert_allclose(np.stack(vanes)[:3, 0], [0.05, 0.1, 0.15], atol=1e-12)
+    np.testing.assert_allclose(vanes[-1], 0.2, atol=1e-12)
+
+
+def test_a_tipped_over_run_fails_its_checks(params, loop):
+    """Started 70 degrees over next to the ground, the robot falls: the run is a crash
+    (tilt, or the duct touches the ground) and fails its scenario's checks."""
+    controller, config, tick = loop
+    sc = scenarios.hop(params, duration=0.6)
+    tipped = state.replace(jnp.asarray(sc.x0), quaternion=quat.from_axis_angle(
+        jnp.array([1.0, 0.0, 0.0]), np.radians(70.0)))
+    res = _short_run(params, loop, config.conditions(), 0.6, np.asarray(tipped), "hop")
+    s = metrics.summarize(res)
+    assert s["crashed"] and s["crash_reason"] in ("tilt", "body contact")
+    checks = scenarios.check("hop", s)
+    assert not checks["no crash"][1]
+    assert not all(ok for _, ok in checks.values())
 
 
 def test_traverse_hops_flies_over_and_hops_again(params, loop):
@@ -125,25 +238,25 @@ def test_traverse_hops_flies_over_and_hops_again(params, loop):
     assert s["max_tilt_deg"] < 20.0
 
 
-def test_strip_keep_out_covers_the_strip_and_stays_low(params):
-    """Every foothold on the strip, and on the ground within 5 cm of it, lies inside a
-    keep-out sphere; the spheres rise no more than 0.1 m above the ground, so the robot
-    can pass at its hopping apex; the task has the shared number of slots."""
-    sc = scenarios.traverse(params)
+@pytest.mark.parametrize("length", [0.3, 1.0, 2.5])
+def test_strip_keep_out_covers_the_strip_and_stays_low(params, length):
+    """Every foothold on the strip, and on the ground within 5 cm of it, lies inside the
+    keep-out; it rises no more than 0.1 m above the ground, so the robot can pass at its
+    hopping apex; one slot serves a strip of any length."""
+    sc = scenarios.traverse(params, strip_length=length)
     obs = sc.task.obstacles
-    c = np.asarray(obs.center)[np.asarray(obs.active) > 0]
-    r = np.asarray(obs.radius)[np.asarray(obs.active) > 0]
     box_c = np.asarray(sc.task.terrain.box_center)[0]
     box_h = np.asarray(sc.task.terrain.box_half_size)[0]
-    xs = np.linspace(-box_h[0] - 0.05, box_h[0] + 0.05, 13) + box_c[0]
+    xs = np.linspace(-box_h[0] - 0.05, box_h[0] + 0.05, 41) + box_c[0]
     ys = np.linspace(-box_h[1] - 0.05, box_h[1] + 0.05, 61)
+    x = state.make_state()
     for z, pad in ((2 * box_h[2], 0.0), (0.0, 0.05)):
         X, Y = np.meshgrid(xs, ys)
         on = (np.abs(X - box_c[0]) <= box_h[0] + pad) & (np.abs(Y) <= box_h[1] + pad)
-        pts = np.stack([X[on], Y[on], np.full(on.sum(), z)], axis=1)
-        inside = np.linalg.norm(pts[:, None] - c[None], axis=2) < r[None]
-        assert inside.any(axis=1).all(), z
-    assert np.max(c[:, 2] + r) <= 0.1 + 1e-9
+        for p in np.stack([X[on], Y[on], np.full(on.sum(), z)], axis=1)[::7]:
+            g = np.asarray(task_lib.keep_out(params, obs, state.replace(x, position=p)))
+            assert g[0] > 0, (p, g)  # the body origin placed at the foothold is inside
+    top = state.replace(x, position=(box_c[0], 0.0, 0.1 + 1e-3))
+    assert np.asarray(task_lib.keep_out(params, obs, top))[0] < 0
+    assert int(np.sum(np.asarray(obs.active))) == 1
     assert obs.radius.shape == (scenarios.OBSTACLE_SLOTS,)
-    with pytest.raises(ValueError, match="slots"):
-        scenarios.strip_spheres(2.0, 10.0)

@@ -1,0 +1,304 @@
+"""Monte Carlo of the closed loop: randomized trials of a scenario, batched and sharded.
+
+Each trial draws, from its own seed (`Trial.seed`, so any trial can be replayed alone):
+- plant errors (`Distributions`): mass and inertia scale, spring stiffness and damping
+  scale, friction, thrust coefficients (c1, c2) and vane effectiveness (c4) scale;
+- loop conditions (`sim.Conditions`): actuation latency, state delay, sensor noise up to
+  motion-capture and IMU grade (each channel a uniform fraction of `noise_max`), rotor
+  time constant;
+- the start: a velocity of up to `start_speed` in a uniformly random direction and a
+  tilt of up to `start_tilt` about a random horizontal axis;
+- one horizontal push of up to `push_speed` at a uniform time in `push_window`;
+- for moving scenarios (fly, traverse) the commanded speed, and for traverse the strip's
+  position and length.
+The controller keeps the nominal parameters (`DashParams.default()`).
+
+A batch of trials is one jitted, vmapped program (`sim.make_run`); its leading axis is
+sharded over every local device with `jax.sharding` (one code path for one CPU, one GPU
+or several GPUs; several hosts: start each with `jax.distributed.initialize()` and the
+same arguments, and every process runs its share of `jax.devices()`). On a CPU the batch
+runs in chunks of `cpu_chunk` trials: vmapped LU solves of larger batches stall XLA's CPU
+thread pool. Each trial's traces become a `sim.SimResult`; success means every acceptance
+check of the scenario (`scenarios.check`, "no crash" included) passes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dash_jax import metrics, mpc, plants, quat, scenarios, sim, state
+from dash_jax.params import DashParams
+
+MOVING = ("fly", "traverse")
+
+
+@dataclasses.dataclass(frozen=True)
+class Distributions:
+    """Ranges the trials draw from, uniform unless said (low, high). Scales multiply the
+    nominal value. noise_max: (position [m], attitude [rad], velocity [m/s], body rate
+    [rad/s], leg [m]): motion capture (1 mm, 0.5 deg, 2 cm/s) and a MEMS IMU's rate noise
+    (0.02 rad/s) with a 2 mm leg sensor."""
+
+    mass_scale: tuple = (0.9, 1.1)
+    inertia_scale: tuple = (0.9, 1.1)
+    spring_scale: tuple = (0.8, 1.2)
+    damping_scale: tuple = (0.5, 1.5)
+    friction: tuple = (0.4, 1.2)
+    thrust_scale: tuple = (0.9, 1.1)
+    vane_scale: tuple = (0.85, 1.15)
+    latency: tuple = (0.0, 0.015)  # [s]
+    state_delay: tuple = (0.0, 0.04)  # [s]
+    noise_max: tuple = (1e-3, np.radians(0.5), 0.02, 0.02, 2e-3)
+    motor_time_constant: tuple = (0.02, 0.04)  # [s], around sim.MOTOR_TIME_CONSTANT
+    start_speed: float = 0.3  # [m/s]
+    start_tilt: float = np.radians(5.0)  # [rad]
+    push_speed: float = 0.5  # [m/s]
+    push_window: tuple = (1.0, 0.6)  # [s] from 1 s to 60 % of the run
+    speed: tuple = (0.1, 0.5)  # [m/s] command of fly and traverse
+    obstacle_x: tuple = (1.5, 2.5)  # [m] traverse strip centre
+    strip_length: tuple = (0.2, 1.0)  # [m] traverse strip length
+
+    @staticmethod
+    def nominal() -> Distributions:
+        """No randomness: every trial is the nominal scenario in the ideal loop."""
+        z = (0.0, 0.0)
+        one = (1.0, 1.0)
+        return Distributions(one, one, one, one, (1.0, 1.0), one, one, z, z,
+                             (0.0,) * 5, z, 0.0, 0.0, 0.0, (1.0, 1.0), (0.3, 0.3),
+                             (2.0, 2.0), (0.3, 0.3))
+
+
+@dataclasses.dataclass(frozen=True)
+class Trial:
+    """One trial: its seed and the factors drawn from it (JSON-ready)."""
+
+    seed: int
+    factors: dict
+
+
+def draw(seed: int, scenario: str, duration: float, dist: Distributions) -> Trial:
+    """The factors of the trial with this seed (host side, numpy)."""
+    rng = np.random.default_rng(seed)
+
+    def u(r):
+        return float(rng.uniform(*r))
+
+    f = {name: u(getattr(dist, name)) for name in (
+        "mass_scale", "inertia_scale", "spring_scale", "damping_scale", "friction",
+        "thrust_scale", "vane_scale", "latency", "state_delay", "motor_time_constant")}
+    f["noise"] = [float(rng.uniform()) * m for m in dist.noise_max]
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    f["start_velocity"] = (direction * rng.uniform(0.0, dist.start_speed)).tolist()
+    f["start_tilt"] = u((0.0, dist.start_tilt))
+    f["start_tilt_axis"] = float(rng.uniform(0.0, 2 * np.pi))
+    angle = rng.uniform(0.0, 2 * np.pi)
+    speed = rng.uniform(0.0, dist.push_speed)
+    f["push_time"] = u((dist.push_window[0], max(dist.push_window[0],
+                                                 dist.push_window[1] * duration)))
+    f["push_velocity"] = [float(speed * np.cos(angle)), float(speed * np.sin(angle)), 0.0]
+    if scenario in MOVING:
+        f["speed"] = u(dist.speed)
+    if scenario == "traverse":
+        f["obstacle_x"] = u(dist.obstacle_x)
+        f["strip_length"] = u(dist.strip_length)
+    return Trial(int(seed), f)
+
+
+def build(trial: Trial, scenario: str, duration: float, params: DashParams, dtype=float):
+    """(Scenario, Plant, Conditions, x0) of a trial: the task keeps `params` (the
+    controller's model), the plant gets the drawn errors."""
+    f = trial.factors
+    kwargs = {"duration": duration}
+    kwargs.update({k: f[k] for k in ("speed", "obstacle_x", "strip_length") if k in f})
+    sc = scenarios.SCENARIOS[scenario](params, **kwargs)
+    m, i = f["mass_scale"], f["inertia_scale"]
+    plant_params = dataclasses.replace(
+        params, body_mass=params.body_mass * m, leg_mass=params.leg_mass * m,
+        body_inertia=np.asarray(params.body_inertia) * m * i,
+        leg_inertia=np.asarray(params.leg_inertia) * m * i,
+        spring_stiffness=params.spring_stiffness * f["spring_scale"],
+        spring_damping=params.spring_damping * f["damping_scale"],
+        friction=f["friction"], c1=params.c1 * f["thrust_scale"],
+        c2=params.c2 * f["thrust_scale"], c4=params.c4 * f["vane_scale"]).validate()
+    pl = plants.plant(plant_params, sc.plant.terrain,
+                      [(f["push_time"], tuple(f["push_velocity"]))])
+    axis = np.array([np.cos(f["start_tilt_axis"]), np.sin(f["start_tilt_axis"]), 0.0])
+    x0 = np.asarray(state.replace(
+        jnp.asarray(sc.x0), quaternion=quat.from_axis_angle(jnp.asarray(axis),
+                                                            f["start_tilt"]),
+        velocity=jnp.asarray(f["start_velocity"])), dtype)
+    cond = sim.Conditions(np.asarray(f["latency"], dtype), np.asarray(f["state_delay"], dtype),
+                          np.asarray(f["noise"], dtype),
+                          np.asarray(f["motor_time_constant"], dtype),
+                          np.asarray(sim.SERVO_RATE, dtype))
+    return sc, pl, cond, x0
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *trees)
+
+
+def wilson(successes: int, n: int, z: float = 1.96):
+    """95 % Wilson score interval (low, high) of a rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+class Runner:
+    """Compiled batch runner of one scenario length and configuration (static), reused
+    across batches of the same size."""
+
+    def __init__(self, controller: mpc.Controller, config: sim.SimConfig, ticks: int):
+        if not config.plant_kind.jittable:
+            raise ValueError("the Monte Carlo needs a jittable plant (lcp or mjx); run "
+                             "MuJoCo (C) trials one by one with --replay")
+        self.controller, self.config, self.ticks = controller, config, ticks
+        run = sim.make_run(controller, config, ticks)
+
+        def one(pl, task, cond, x0, key):
+            carry = sim.initial_carry(controller, config, task, pl, x0, key)
+            return run(pl, task, cond, carry)[1]
+
+        self._batched = jax.jit(jax.vmap(one))
+
+    def __call__(self, pl, task, cond, x0, keys):
+        """TickLog [B, ticks, ...] of a batch of trials (stacked pytrees, leading axis B),
+        the batch sharded over every local device (B padded to a multiple of them)."""
+        devices = jax.local_devices()
+        b = keys.shape[0]
+        pad = (-b) % len(devices)
+        args = (pl, task, cond, x0, keys)
+        if pad:
+            args = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]),
+                                args)
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("trials",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
+        args = jax.device_put(args, sharding)
+        logs = jax.device_get(self._batched(*args))
+        return jax.tree.map(lambda a: a[:b], logs)
+
+
+def evaluate(name: str, trial: Trial, sc, pl, logs, config, mpc_dt) -> dict:
+    """Summary, checks and outcome of one trial from its stacked TickLog."""
+    res = sim.result_from_logs(logs, sc.task, pl, config, mpc_dt)
+    summary = metrics.summarize(res)
+    if name == "traverse":
+        summary.update(scenarios.phases_around(res, sc))
+    checks = scenarios.check(name, summary)
+    failed = [k for k, (_, ok) in checks.items() if not ok]
+    return {"seed": trial.seed, "success": not failed, "crashed": summary["crashed"],
+            "crash_reason": summary["crash_reason"], "failed_checks": failed,
+            "factors": trial.factors,
+            "metrics": {k: summary[k] for k in (
+                "hops_per_s", "max_tilt_deg", "horizontal_drift_m",
+                "steady_position_error_m", "steady_velocity_rms_mps",
+                "keep_out_violation_m", "min_body_clearance_m", "injected_effort_Ns",
+                "crash_time_s")}}
+
+
+def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
+        config: sim.SimConfig | None = None, controller: mpc.Controller | None = None,
+        dist: Distributions | None = None, batch: int | None = None,
+        out_dir: str | None = None, progress=None, dtype=jnp.float64) -> dict:
+    """Run `trials` trials of scenario `name` with seeds seed .. seed + trials - 1.
+
+    batch: trials per compiled batch (default: 16 per device on a CPU, 256 per device
+    otherwise); out_dir: the JSON report is rewritten there after every batch (partial
+    results); progress(done, total): called after every batch. Returns the report
+    (`report`)."""
+    if name not in scenarios.SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    controller = controller or mpc.Controller(mpc.MPCConfig())
+    config = config or sim.SimConfig()
+    dist = dist or Distributions()
+    duration = duration or scenarios.DURATIONS[name]
+    ticks = int(round(duration / controller.config.dt))
+    params = DashParams.default().astype(dtype)
+    ndev = len(jax.local_devices())
+    cpu = jax.local_devices()[0].platform == "cpu"
+    batch = batch or (16 if cpu else 256) * ndev
+    runner = Runner(controller, config, ticks)
+    results, start = [], time.perf_counter()
+    for first in range(0, trials, batch):
+        seeds = range(seed + first, seed + min(trials, first + batch))
+        drawn = [draw(s, name, duration, dist) for s in seeds]
+        built = [build(t, name, duration, params, dtype) for t in drawn]
+        for _, _, cond, _ in built:
+            sim.check_conditions(cond, config, controller.config.dt)
+        pl = _stack([sim.prepare(config, b[1]) for b in built])
+        task = _stack([b[0].task for b in built])
+        cond = _stack([b[2] for b in built])
+        x0 = np.stack([b[3] for b in built])
+        keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
+        logs = runner(pl, task, cond, x0, keys)
+        for j, (t, (sc, p, _, _)) in enumerate(zip(drawn, built, strict=True)):
+            one = jax.tree.map(lambda a, j=j: a[j], logs)
+            results.append(evaluate(name, t, sc, p, one, config, controller.config.dt))
+        rep = report(name, results, duration, dist, config, time.perf_counter() - start)
+        if out_dir is not None:
+            write_report(rep, out_dir)
+        if progress is not None:
+            progress(len(results), trials, rep)
+    return rep
+
+
+def report(name, results, duration, dist, config, wall_s) -> dict:
+    """Success and crash rates with 95 % intervals, the failed trials, per-factor data."""
+    n = len(results)
+    ok = sum(r["success"] for r in results)
+    crashes = sum(r["crashed"] for r in results)
+    reasons = {}
+    for r in results:
+        for c in r["failed_checks"]:
+            reasons[c] = reasons.get(c, 0) + 1
+    d = jax.local_devices()[0]
+    return {"scenario": name, "trials": n, "duration_s": duration,
+            "device": f"{d.platform}:{getattr(d, 'device_kind', '')} x "
+                      f"{len(jax.local_devices())}",
+            "plant": type(config.plant_kind).__name__, "wall_s": wall_s,
+            "success_rate": ok / n, "success_ci95": wilson(ok, n),
+            "crash_rate": crashes / n, "crash_ci95": wilson(crashes, n),
+            "failed_checks": reasons,
+            "failed": [{k: r[k] for k in ("seed", "failed_checks", "crash_reason")}
+                       for r in results if not r["success"]],
+            "distributions": dataclasses.asdict(dist), "results": results}
+
+
+def write_report(rep: dict, out_dir: str) -> str:
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, f"montecarlo_{rep['scenario']}.json")
+    with open(path, "w") as fh:
+        json.dump(rep, fh, indent=1, default=float)
+    return path
+
+
+def factor_table(rep: dict) -> dict:
+    """{factor: (values [n], success [n])} of a report's scalar factors (for plots)."""
+    rows = rep["results"]
+    success = np.array([r["success"] for r in rows], bool)
+    out = {}
+    for key, value in rows[0]["factors"].items():
+        if np.isscalar(value):
+            out[key] = (np.array([r["factors"][key] for r in rows], float), success)
+        elif key in ("start_velocity", "push_velocity", "noise"):
+            out[key] = (np.array([np.linalg.norm(r["factors"][key]) for r in rows]), success)
+    return out
+
+
+__all__ = ["Distributions", "Trial", "draw", "build", "Runner", "evaluate", "run", "report",
+           "write_report", "wilson", "factor_table", "MOVING"]

@@ -1,0 +1,137 @@
+"""Monte Carlo harness: reproducible draws, honest rates, sharded = unsharded.
+
+A small controller (N = 5, 2 iterations) keeps the compiles short; the rates it gives
+are not the real controller's (benchmarks and the CLI run that)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dash_jax import DashParams, montecarlo, mpc, scenarios, sim
+
+SMALL = mpc.Controller(mpc.MPCConfig(horizon=5, iterations=2))
+
+
+def test_draws_are_reproducible_and_in_range():
+    dist = montecarlo.Distributions()
+    a = montecarlo.draw(7, "traverse", 14.0, dist)
+    assert a == montecarlo.draw(7, "traverse", 14.0, dist)
+    assert a != montecarlo.draw(8, "traverse", 14.0, dist)
+    for seed in range(50):
+        f = montecarlo.draw(seed, "traverse", 14.0, dist).factors
+        assert 0.9 <= f["mass_scale"] <= 1.1 and 0.4 <= f["friction"] <= 1.2
+        assert 0.0 <= f["latency"] <= 0.015 and 0.0 <= f["state_delay"] <= 0.04
+        assert np.linalg.norm(f["start_velocity"]) <= 0.3 + 1e-12
+        assert np.linalg.norm(f["push_velocity"]) <= 0.5 + 1e-12
+        assert 1.0 <= f["push_time"] <= 0.6 * 14.0
+        assert 0.1 <= f["speed"] <= 0.5 and 0.2 <= f["strip_length"] <= 1.0
+        assert all(0 <= n <= m for n, m in zip(f["noise"], dist.noise_max, strict=True))
+    assert "speed" not in montecarlo.draw(0, "hop", 10.0, dist).factors
+
+
+def test_build_applies_the_plant_errors_not_the_controllers(params):
+    trial = montecarlo.draw(3, "traverse", 2.0, montecarlo.Distributions())
+    sc, pl, cond, x0 = montecarlo.build(trial, "traverse", 2.0, params)
+    f = trial.factors
+    assert float(sc.task.params.body_mass) == float(params.body_mass)
+    assert float(pl.params.body_mass) == pytest.approx(float(params.body_mass)
+                                                       * f["mass_scale"])
+    assert float(pl.params.c4) == pytest.approx(float(params.c4) * f["vane_scale"])
+    assert float(cond.state_delay) == f["state_delay"]
+    np.testing.assert_allclose(x0[8:11], f["start_velocity"])
+    assert np.asarray(sc.task.terrain.box_half_size)[0, 0] == pytest.approx(
+        f["strip_length"] / 2)
+
+
+def test_wilson_interval():
+    lo, hi = montecarlo.wilson(95, 100)
+    assert 0.88 < lo < 0.9 and 0.97 < hi < 0.99
+    assert montecarlo.wilson(0, 10)[0] == 0.0 and montecarlo.wilson(10, 10)[1] == 1.0
+
+
+@pytest.fixture(scope="module")
+def small_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mc")
+    rep = montecarlo.run("hop", 3, seed=11, duration=0.6, controller=SMALL, batch=3,
+                         out_dir=str(out))
+    return rep, out
+
+
+def test_a_small_monte_carlo_reports_every_trial(small_report):
+    rep, out = small_report
+    assert rep["trials"] == 3 and [r["seed"] for r in rep["results"]] == [11, 12, 13]
+    ok = sum(r["success"] for r in rep["results"])
+    assert rep["success_rate"] == ok / 3
+    assert rep["success_ci95"] == montecarlo.wilson(ok, 3)
+    assert len(rep["failed"]) == 3 - ok
+    for r in rep["results"]:
+        assert r["success"] == (not r["failed_checks"])
+        assert r["crashed"] == ("no crash" in r["failed_checks"])
+    saved = json.loads((out / "montecarlo_hop.json").read_text())
+    assert saved["trials"] == 3
+
+
+def test_a_batched_trial_equals_its_replay(params, small_report):
+    """The trial of a seed run alone through `sim.simulate` gives the batch's result."""
+    rep, _ = small_report
+    row = rep["results"][1]
+    trial = montecarlo.draw(row["seed"], "hop", 0.6, montecarlo.Distributions())
+    sc, pl, cond, x0 = montecarlo.build(trial, "hop", 0.6, DashParams.default())
+    res = sim.simulate(SMALL, sc.task, pl, x0, 0.6, sim.SimConfig(), seed=row["seed"],
+                       conditions=cond)
+    one = montecarlo.evaluate("hop", trial, sc, pl, _logs_of(res), sim.SimConfig(), 0.03)
+    for k in ("hops_per_s", "max_tilt_deg", "horizontal_drift_m"):
+        assert one["metrics"][k] == pytest.approx(row["metrics"][k], rel=1e-6, abs=1e-9)
+    assert one["success"] == row["success"]
+
+
+def _logs_of(res):
+    """The TickLog of a SimResult, for `evaluate` (n = 6 plant steps per tick)."""
+    n = 6
+    return sim.TickLog(res.X.reshape(-1, n, 15), res.thrust.reshape(-1, n),
+                       res.vanes.reshape(-1, n, 4), res.mode.reshape(-1, n),
+                       res.step_status.reshape(-1, n), res.body_clearance.reshape(-1, n),
+                       res.status, res.solver_status, res.iterations, res.cost,
+                       res.predicted_contact, res.keep_out.reshape(-1, n,
+                                                                   res.keep_out.shape[1]))
+
+
+SHARDED = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+from dash_jax import montecarlo, mpc
+ctrl = mpc.Controller(mpc.MPCConfig(horizon=5, iterations=2))
+rep = montecarlo.run("hop", 4, seed=3, duration=0.3, controller=ctrl, batch=4)
+print(json.dumps({"devices": len(jax.local_devices()),
+                  "metrics": [r["metrics"] for r in rep["results"]]}))
+"""
+
+
+def test_sharding_over_four_host_devices_changes_no_trial():
+    """The batch sharded over 4 (forced) CPU devices gives each trial the result it has
+    on one device."""
+    out = {}
+    for count in (1, 4):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={count}",
+                   JAX_PLATFORMS="cpu")
+        run = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True,
+                             text=True, timeout=900, check=True)
+        out[count] = json.loads(run.stdout.strip().splitlines()[-1])
+    assert out[1]["devices"] == 1 and out[4]["devices"] == 4
+    for a, b in zip(out[1]["metrics"], out[4]["metrics"], strict=True):
+        for k, v in a.items():
+            assert b[k] == pytest.approx(v, rel=1e-9, abs=1e-12) if v is not None else \
+                b[k] is None, k
+
+
+def test_bad_arguments(params):
+    with pytest.raises(ValueError, match="scenario"):
+        montecarlo.run("cartwheel", 1)
+    with pytest.raises(ValueError, match="trials"):
+        montecarlo.run("hop", 0)
+    assert set(scenarios.DURATIONS) == set(scenarios.SCENARIOS)
