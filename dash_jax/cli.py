@@ -46,29 +46,30 @@ def _flight(args) -> int:
 
 
 def _progress(name: str, quiet: bool, plant_dt: float):
-    """A one-line progress bar on stderr: tick, simulated time, touchdowns, status."""
-    state = {"modes": [], "start": time.perf_counter()}
+    """A tqdm progress bar on stderr: ticks, touchdowns so far, controller status."""
+    from tqdm import tqdm
+
+    state = {"modes": [], "bar": None}
 
     def report(i, ticks, log):
         import numpy as np
 
         from dash_jax.metrics import contact_phases
-
-        state["modes"].append(np.asarray(log.mode))
-        if quiet or (i % 10 and i != ticks - 1):
-            return
-        hops = contact_phases(np.concatenate(state["modes"]), plant_dt).size
-        done = (i + 1) / ticks
-        bar = "#" * int(30 * done) + "-" * (30 - int(30 * done))
         from dash_jax.mpc import ControlStatus
 
-        sys.stderr.write(f"\r{name} [{bar}] {100 * done:5.1f}%  tick {i + 1}/{ticks}  "
-                         f"hops {hops:3d}  status "
-                         f"{ControlStatus(int(log.status)).name:<17s} "
-                         f"{time.perf_counter() - state['start']:6.1f} s")
+        state["modes"].append(np.asarray(log.mode))
+        if quiet:
+            return
+        if state["bar"] is None:
+            state["bar"] = tqdm(total=ticks, desc=name, unit="tick", file=sys.stderr)
+        bar = state["bar"]
+        bar.update(1)
+        if i % 10 == 0 or i == ticks - 1:
+            hops = contact_phases(np.concatenate(state["modes"]), plant_dt).size
+            bar.set_postfix(hops=hops, status=ControlStatus(int(log.status)).name,
+                            refresh=False)
         if i == ticks - 1:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+            bar.close()
 
     return report
 
@@ -311,22 +312,22 @@ def _montecarlo(args) -> int:
     config = sim_config(args)
     dist = (montecarlo.Distributions.nominal() if args.nominal
             else montecarlo.Distributions())
-    start = time.perf_counter()
     print(f"montecarlo {args.scenario}: {args.trials} trials, seeds {args.seed} .. "
           f"{args.seed + args.trials - 1}, plant {args.plant}, devices "
           f"{jax.local_devices()}")
 
+    from tqdm import tqdm
+
+    bar = None if args.quiet else tqdm(total=args.trials, desc=args.scenario, unit="trial",
+                                       file=sys.stderr)
+
     def progress(done, total, rep):
-        if args.quiet:
-            return
-        bar = "#" * int(30 * done / total) + "-" * (30 - int(30 * done / total))
-        sys.stderr.write(f"\r{args.scenario} [{bar}] {done}/{total} trials  success "
-                         f"{100 * rep['success_rate']:5.1f} %  crashes "
-                         f"{100 * rep['crash_rate']:5.1f} %  "
-                         f"{time.perf_counter() - start:6.1f} s")
-        if done == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        if bar is not None:
+            bar.update(done - bar.n)
+            bar.set_postfix(success=f"{100 * rep['success_rate']:.1f} %",
+                            crashes=f"{100 * rep['crash_rate']:.1f} %")
+            if done == total:
+                bar.close()
 
     rep = montecarlo.run(args.scenario, args.trials, args.seed, args.duration, config,
                          controller, dist, args.batch, out, progress)
@@ -357,9 +358,9 @@ def _replay(args, out) -> int:
 
     from dash_jax import DashParams, metrics, montecarlo, mpc, plots, scenarios, sim
 
-    duration = args.duration or scenarios.DURATIONS[args.scenario]
     dist = (montecarlo.Distributions.nominal() if args.nominal
             else montecarlo.Distributions())
+    duration = args.duration or montecarlo.default_duration(args.scenario, dist)
     trial = montecarlo.draw(args.replay, args.scenario, duration, dist)
     sc, pl, cond, x0 = montecarlo.build(trial, args.scenario, duration,
                                         DashParams.default())

@@ -10,7 +10,10 @@ Each trial draws, from its own seed (`Trial.seed`, so any trial can be replayed 
   tilt of up to `start_tilt` about a random horizontal axis;
 - one horizontal push of up to `push_speed` at a uniform time in `push_window`;
 - for moving scenarios (fly, traverse) the commanded speed, and for traverse the strip's
-  position and length.
+  length and position: its keep-out begins after `traverse_lead` seconds of hopping at
+  the commanded speed, so every trial can reach it, and the traverse trials last
+  `traverse_duration(dist)`, long enough to cross the longest strip at the slowest
+  speed and hop `scenarios.TRAVERSE_HOPS` times after it.
 The controller keeps the nominal parameters (`DashParams.default()`).
 
 A batch of trials is one jitted, vmapped program (`sim.make_run`); its leading axis is
@@ -63,7 +66,7 @@ class Distributions:
     push_speed: float = 0.5  # [m/s]
     push_window: tuple = (1.0, 0.6)  # [s] from 1 s to 60 % of the run
     speed: tuple = (0.1, 0.5)  # [m/s] command of fly and traverse
-    obstacle_x: tuple = (1.5, 2.5)  # [m] traverse strip centre
+    traverse_lead: tuple = (2.5, 4.0)  # [s] of hopping before the strip's keep-out
     strip_length: tuple = (0.2, 1.0)  # [m] traverse strip length
 
     @staticmethod
@@ -73,7 +76,25 @@ class Distributions:
         one = (1.0, 1.0)
         return Distributions(one, one, one, one, (1.0, 1.0), one, one, z, z,
                              (0.0,) * 5, z, 0.0, 0.0, 0.0, (1.0, 1.0), (0.3, 0.3),
-                             (2.0, 2.0), (0.3, 0.3))
+                             (5.2, 5.2), (0.3, 0.3))
+
+
+# [m] the strip's keep-out reaches this far beyond the strip at ground level
+STRIP_REACH = float(np.sqrt(scenarios.STRIP_RADIUS**2 - scenarios.STRIP_DEPTH**2)
+                    - scenarios.STRIP_END)
+HOPS_AFTER_TIME = 3.0  # [s] after the strip: time for TRAVERSE_HOPS hops (0.6 s each)
+
+
+def traverse_duration(dist: Distributions) -> float:
+    """[s] of a traverse trial: the longest lead, the longest strip and its keep-out
+    crossed at the slowest speed, then `HOPS_AFTER_TIME`."""
+    cross = (dist.strip_length[1] + 2 * STRIP_REACH) / dist.speed[0]
+    return float(np.ceil(dist.traverse_lead[1] + cross + HOPS_AFTER_TIME))
+
+
+def default_duration(name: str, dist: Distributions) -> float:
+    """[s] of a trial: the scenario's default, `traverse_duration` for traverse."""
+    return traverse_duration(dist) if name == "traverse" else scenarios.DURATIONS[name]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,8 +129,10 @@ def draw(seed: int, scenario: str, duration: float, dist: Distributions) -> Tria
     if scenario in MOVING:
         f["speed"] = u(dist.speed)
     if scenario == "traverse":
-        f["obstacle_x"] = u(dist.obstacle_x)
         f["strip_length"] = u(dist.strip_length)
+        f["traverse_lead"] = u(dist.traverse_lead)
+        f["obstacle_x"] = (f["speed"] * f["traverse_lead"] + STRIP_REACH
+                           + f["strip_length"] / 2)
     return Trial(int(seed), f)
 
 
@@ -226,7 +249,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     controller = controller or mpc.Controller(mpc.MPCConfig())
     config = config or sim.SimConfig()
     dist = dist or Distributions()
-    duration = duration or scenarios.DURATIONS[name]
+    duration = duration or default_duration(name, dist)
     ticks = int(round(duration / controller.config.dt))
     params = DashParams.default().astype(dtype)
     ndev = len(jax.local_devices())
@@ -300,5 +323,6 @@ def factor_table(rep: dict) -> dict:
     return out
 
 
-__all__ = ["Distributions", "Trial", "draw", "build", "Runner", "evaluate", "run", "report",
+__all__ = ["Distributions", "Trial", "draw", "traverse_duration", "default_duration",
+           "STRIP_REACH", "HOPS_AFTER_TIME", "build", "Runner", "evaluate", "run", "report",
            "write_report", "wilson", "factor_table", "MOVING"]

@@ -293,11 +293,11 @@ def make_host_tick(controller: mpc.Controller, config: SimConfig):
     kind = config.plant_kind
 
     @jax.jit
-    def control(task, cond, carry: Carry, t):
-        key, sub, inner = jax.random.split(carry.key, 3)
-        x_seen, age = _delayed(carry.history, cond, config)
+    def control(task, cond, history, cstate, key, t):
+        key, sub, inner = jax.random.split(key, 3)
+        x_seen, age = _delayed(history, cond, config)
         y = measure(x_seen, sub, cond.noise)
-        command, cstate, info = controller.step(task, y, t, carry.controller, t - age)
+        command, cstate, info = controller.step(task, y, t, cstate, t - age)
         return command, cstate, info, key, inner
 
     @jax.jit
@@ -310,7 +310,8 @@ def make_host_tick(controller: mpc.Controller, config: SimConfig):
 
     def tick(pl: Plant, task: task_lib.Task, cond: Conditions, carry: Carry, t):
         t = float(t)
-        command, cstate, info, key, inner = control(task, cond, carry, t)
+        command, cstate, info, key, inner = control(task, cond, carry.history,
+                                                    carry.controller, carry.key, t)
         pstate, act, history = carry.plant, carry.actuators, np.asarray(carry.history)
         rows = []
         for i in range(n):

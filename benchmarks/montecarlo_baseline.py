@@ -1,0 +1,81 @@
+"""Monte Carlo baseline of the controller: success and crash rates per scenario.
+
+    python benchmarks/montecarlo_baseline.py --trials 200            # LCP plant
+    python benchmarks/montecarlo_baseline.py --trials 50 --plant mjx # MJX plant
+    python benchmarks/montecarlo_baseline.py --smoke                  # 2 short trials
+
+Runs `montecarlo.run` with the default distributions (`montecarlo.Distributions`) and
+the default controller for each scenario, seeds 0 .. trials - 1, and writes
+benchmarks/results/montecarlo_<plant>_<backend>.json: per scenario the trials, success
+and crash rates with 95 % intervals, the checks that failed (counts), the crash
+reasons, the factors whose range splits success most (success rate in the lower and
+upper third of each factor's range) and the wall time; the full per-trial reports go to
+--reports (default: next to the JSON, in montecarlo_reports/).
+"""
+
+import argparse
+import os
+import sys
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import add_output_args, output_dir, write  # noqa: E402
+
+from dash_jax import montecarlo, plants, sim  # noqa: E402
+
+KINDS = {"lcp": plants.LCPPlant, "mjx": plants.MJXPlant}
+
+
+def factor_split(rep):
+    """{factor: (success in its lowest third, in its highest third)}, most split first."""
+    out = {}
+    for name, (values, success) in montecarlo.factor_table(rep).items():
+        lo, hi = np.quantile(values, [1 / 3, 2 / 3])
+        low, high = success[values <= lo], success[values >= hi]
+        if low.size and high.size and hi > lo:
+            out[name] = (float(low.mean()), float(high.mean()))
+    return dict(sorted(out.items(), key=lambda kv: -abs(kv[1][0] - kv[1][1])))
+
+
+def main(argv=None):
+    parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser.add_argument("--trials", type=int, default=200)
+    parser.add_argument("--plant", choices=sorted(KINDS), default="lcp")
+    parser.add_argument("--scenarios", nargs="+", default=["hop", "fly", "traverse"])
+    parser.add_argument("--batch", type=int, default=None)
+    parser.add_argument("--reports", default=None, help="folder of the per-trial reports")
+    args = parser.parse_args(argv)
+    trials = 2 if args.smoke else args.trials
+    config = sim.SimConfig(plant_kind=KINDS[args.plant]())
+    reports = args.reports or os.path.join(output_dir(args), "montecarlo_reports")
+    out = {"plant": args.plant, "trials": trials, "scenarios": {}}
+    for name in args.scenarios:
+        duration = 0.3 if args.smoke else None
+
+        def progress(done, total, rep, name=name):
+            print(f"{name}: {done}/{total} trials, success {rep['success_rate']:.3f}, "
+                  f"crashes {rep['crash_rate']:.3f}, {rep['wall_s']:.0f} s", flush=True)
+
+        rep = montecarlo.run(name, trials, 0, duration, config, batch=args.batch,
+                             out_dir=os.path.join(reports, args.plant), progress=progress)
+        crashes = {}
+        for r in rep["results"]:
+            if r["crash_reason"]:
+                crashes[r["crash_reason"]] = crashes.get(r["crash_reason"], 0) + 1
+        out["scenarios"][name] = {
+            k: rep[k] for k in ("trials", "duration_s", "device", "success_rate",
+                                "success_ci95", "crash_rate", "crash_ci95",
+                                "failed_checks", "wall_s")}
+        out["scenarios"][name].update({
+            "crash_reasons": crashes, "failed_seeds": [r["seed"] for r in rep["failed"]],
+            "success_low_vs_high_third_of_each_factor": factor_split(rep)})
+    write(f"montecarlo_{args.plant}", out, args)
+
+
+if __name__ == "__main__":
+    main()
