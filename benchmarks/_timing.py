@@ -1,12 +1,18 @@
-"""Shared timing helpers for the benchmark scripts (not part of the library)."""
+"""Shared helpers of the benchmark scripts (not part of the library): timing, the
+`--smoke` / `--out` options every script takes, and the JSON writer."""
 
+import argparse
 import json
 import os
 import platform
+import tempfile
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
 def timeit(fn, *args, repeats=50, warmup=3):
@@ -22,16 +28,47 @@ def timeit(fn, *args, repeats=50, warmup=3):
             "repeats": repeats}
 
 
+def cast(tree, dtype):
+    """Every floating leaf of `tree` as a jax array of `dtype` (other leaves kept)."""
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(
+        jnp.asarray(a).dtype, jnp.floating) else a, tree)
+
+
 def device_name():
     d = jax.devices()[0]
     return f"{d.platform}:{getattr(d, 'device_kind', '')}"
 
 
-def write(name, payload):
+def add_output_args(parser: argparse.ArgumentParser):
+    """--smoke (tiny sizes; CI runs it) and --out (the JSON folder)."""
+    parser.add_argument("--smoke", action="store_true",
+                        help="tiny sizes and few repetitions, to check that the script runs; "
+                             "writes to --out or a temporary folder, never to "
+                             "benchmarks/results/")
+    parser.add_argument("--out", default=None,
+                        help="folder of the JSON (default $DASH_BENCH_OUT, else "
+                             "benchmarks/results/; with --smoke a temporary folder)")
+    return parser
+
+
+def output_dir(args) -> str:
+    """The folder a run writes to: --out, else a fresh temporary folder for a smoke run
+    (its numbers are not results), else $DASH_BENCH_OUT or benchmarks/results/."""
+    if args.out:
+        return args.out
+    if args.smoke:
+        return tempfile.mkdtemp(prefix="dash_bench_smoke_")
+    return os.environ.get("DASH_BENCH_OUT", RESULTS)
+
+
+def write(name, payload, args=None):
+    """Write `payload` (plus device, versions, CPU and the smoke flag) to
+    <output_dir(args)>/<name>_<backend>.json (without args: $DASH_BENCH_OUT, else
+    benchmarks/results/)."""
     payload = {"device": device_name(), "jax": jax.__version__,
-               "cpu": platform.processor() or platform.machine(), **payload}
-    here = os.path.dirname(os.path.abspath(__file__))
-    out = os.environ.get("DASH_BENCH_OUT", os.path.join(here, "results"))
+               "cpu": platform.processor() or platform.machine(),
+               **({} if args is None else {"smoke": args.smoke}), **payload}
+    out = os.environ.get("DASH_BENCH_OUT", RESULTS) if args is None else output_dir(args)
     os.makedirs(out, exist_ok=True)
     backend = jax.devices()[0].platform
     path = os.path.join(out, f"{name}_{backend}.json")

@@ -2,18 +2,21 @@
 
     python benchmarks/gait_sweep.py --duration 8 --grid att=20,400 rate=1,10
     python benchmarks/gait_sweep.py --horizon 30 --iterations 6 --grid apex=0.1,0.25
+    python benchmarks/gait_sweep.py --smoke --grid att=20,400 --obstacle   # CI: 3 ticks
 
 Every combination of the grid values is one robot; all robots run side by side in one
-vmapped, jitted closed loop (`sim.make_tick`) on flat ground, from standing, with a
+vmapped, jitted closed loop (`sim.make_tick`) on flat ground (with --obstacle: the
+traverse strip and its keep-out zone, for the plant too), from standing, with a
 velocity command along x that starts after `hold` seconds. Weight knobs are traced, so
 the whole grid shares one compilation; horizon, iterations and rho are static (one run
 per value; defaults: `mpc.MPCConfig()`'s). Writes
 benchmarks/results/gait_sweep_<backend>.json: per robot its knob values, hops, the time
 it stayed upright (tilt < 30 deg), maximum tilt while upright, mean velocity over the
 last half, final position error and mean injected thrust. Use a GPU (device tool) for
-grids of more than a few robots; on CPU keep the grid small.
+grids of more than a few robots; on CPU keep the grid small. `--smoke` runs 0.09 s (3
+ticks) unless --duration is given and writes to a temporary folder (or --out).
 
-Knobs (defaults are `mpc.Weights.default()` and the traverse reference):
+Knobs (defaults are `task.Weights.default()` and the traverse reference):
   pos     horizontal position weight (x, y)     att    roll/pitch weight
   rate    roll/pitch rate weight                vel    horizontal velocity weight
   R       thrust weight                         vane   vane-angle weight
@@ -38,72 +41,95 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import write  # noqa: E402
+from _timing import add_output_args, write  # noqa: E402
 
-from dash_jax import DashParams, dynamics, mpc, scenarios, sim, terrain  # noqa: E402
+from dash_jax import (  # noqa: E402
+    DashParams,
+    actuation,
+    dynamics,
+    metrics,
+    mpc,
+    plants,
+    scenarios,
+    sim,
+    state,
+    terrain,
+)
+from dash_jax import task as task_lib  # noqa: E402
 
 DEFAULTS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 8.0, "R": 0.02, "vane": 1.0,
             "QE": 3.0, "term": 10.0, "tatt": 50.0, "apex": 0.10, "speed": 0.3, "hold": 0.0}
 
 
+def tangent_part(d, name):
+    """The part `name` (one of state.TANGENT_PARTS) of a tangent vector d (14,)."""
+    return np.array(d[getattr(state, f"D_{name.upper()}")], float)
+
+
 def weights(k):
-    w = mpc.Weights.default()
-    s = np.array(w.state)
-    s[[0, 1]] = k["pos"]
-    s[[3, 4]] = k["att"]
-    s[[10, 11]] = k["rate"]
-    s[[7, 8]] = k["vel"]
-    c = np.array(w.control)
-    c[0] = k["R"]
-    c[1:] = k["vane"]
-    term = np.full(dynamics.NDX + 1, k["term"])
-    term[[3, 4, 10, 11]] = k["tatt"]
-    return mpc.Weights(s, np.asarray(k["QE"]), c, term)
+    """`Weights.default()` with the knobs' values: x-y position and velocity, roll-pitch
+    attitude and rate, thrust and vanes, the terminal factors; yaw, heights and the leg
+    keep their defaults. With the DEFAULTS knobs it is `Weights.default()`."""
+    base = task_lib.Weights.default()
+    parts = {name: tangent_part(base.state, name) for name in state.TANGENT_PARTS}
+    parts["position"][:2] = k["pos"]
+    parts["rotation"][:2] = k["att"]
+    parts["velocity"][:2] = k["vel"]
+    parts["body_rate"][:2] = k["rate"]
+    control = np.full(actuation.NU, k["vane"])  # u = [T_p, alpha_1..4]
+    control[0] = k["R"]
+    roll_pitch = (k["tatt"], k["tatt"], k["term"])
+    terminal = task_lib.terminal_factors(k["term"], rotation=roll_pitch, body_rate=roll_pitch)
+    return task_lib.Weights(state.tangent(**parts), np.asarray(k["QE"]), control, terminal)
 
 
 def task(params, k, obstacle):
     z = float(dynamics.standing_height(params)) + k["apex"] / 2
-    energy = mpc.hop_energy(params, k["apex"]) + 0.5 * params.total_mass * k["speed"]**2
+    energy = task_lib.hop_energy(params, k["apex"]) + 0.5 * params.total_mass * k["speed"]**2
     span = 60.0
-    ref = mpc.waypoints([-1.0, k["hold"], k["hold"] + span],
-                        [[0.0, 0.0, z], [0.0, 0.0, z], [k["speed"] * span, 0.0, z]],
-                        energy)
+    ref = task_lib.waypoints([-1.0, k["hold"], k["hold"] + span],
+                             [[0.0, 0.0, z], [0.0, 0.0, z], [k["speed"] * span, 0.0, z]],
+                             energy)
     if obstacle:
         tr = scenarios.traverse(params)
-        return mpc.Task(ref, tr.task.obstacles, tr.task.terrain, weights(k), params)
-    return mpc.Task(ref, mpc.obstacles([]), terrain.flat(), weights(k), params)
+        return task_lib.Task(ref, tr.task.obstacles, tr.task.terrain, weights(k), params)
+    return task_lib.Task(ref, task_lib.obstacles([]), terrain.flat(), weights(k), params)
 
 
 def obstacle_metrics(X, mode, plant_dt, tk):
-    """Traverse metrics (`scenarios.passage`) and the keep-out violation."""
-    g = np.asarray(jax.vmap(lambda x: mpc.keep_out(tk.params, tk.obstacles, x))(X))
+    """Traverse metrics (`metrics.passage`) and the keep-out violation."""
+    g = np.asarray(jax.vmap(lambda x: task_lib.keep_out(tk.params, tk.obstacles, x))(X))
     return {"keep_out_violation_m": float(max(0.0, np.max(g))),
-            **scenarios.passage(X, mode, plant_dt, tk.terrain)}
+            **metrics.passage(X, mode, plant_dt, tk.terrain)}
 
 
-def metrics(X, mode, thrust, ref, plant_dt, thrust_min):
-    """Per-robot metrics from plant traces X [T, 15], mode [T], thrust [T]."""
-    tilt = np.degrees(sim.tilt(X))
-    fallen = np.flatnonzero((tilt > 30.0) | (X[:, 2] < 0.3))
+def robot_metrics(X, mode, thrust, ref, plant_dt, thrust_min):
+    """Per-robot metrics from plant traces X [T, 15], mode [T], thrust [T] and the
+    reference position ref [T, 3]."""
+    tilt = np.degrees(metrics.tilt(X))
+    p = state.position(X)
+    fallen = np.flatnonzero((tilt > 30.0) | (p[:, 2] < 0.3))
     upright = fallen[0] if fallen.size else X.shape[0]
     half = slice(X.shape[0] // 2, None)
     return {
-        "hops": int(sim.contact_phases(mode[:upright], plant_dt).size),
+        "hops": int(metrics.contact_phases(mode[:upright], plant_dt).size),
         "upright_s": float(upright * plant_dt),
         "max_tilt_deg": float(np.max(tilt[:max(upright, 1)])),
-        "mean_vx_second_half": float(np.mean(X[half, 8])),
-        "final_x_error_m": float(X[-1, 0] - ref[-1, 0]),
-        "max_horizontal_error_m": float(np.max(np.linalg.norm(X[:upright, :2]
+        "mean_vx_second_half": float(np.mean(state.velocity(X[half])[:, 0])),
+        "final_x_error_m": float(p[-1, 0] - ref[-1, 0]),
+        "max_horizontal_error_m": float(np.max(np.linalg.norm(p[:upright, :2]
                                                               - ref[:upright, :2], axis=1)))
         if upright else 0.0,
-        "mean_injected_thrust_N": float(np.mean(np.abs(thrust - thrust_min))),
+        "mean_injected_thrust_N": metrics.injected_effort(thrust, thrust_min, plant_dt)
+        / (len(thrust) * plant_dt),
         "stance_fraction": float(np.mean(mode[:upright] > 0)) if upright else 0.0,
     }
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=8.0)
+    ap.add_argument("--duration", type=float, default=None,
+                    help="closed-loop seconds (default 8; smoke 0.09)")
     base = mpc.MPCConfig()
     ap.add_argument("--horizon", type=int, default=base.horizon)
     ap.add_argument("--iterations", type=int, default=base.iterations)
@@ -113,7 +139,10 @@ def main():
     ap.add_argument("--obstacle", action="store_true",
                     help="the traverse strip and its keep-out spheres in every robot's task")
     ap.add_argument("--tag", default="", help="suffix of the JSON name")
+    add_output_args(ap)
     args = ap.parse_args()
+    if args.duration is None:
+        args.duration = 0.09 if args.smoke else 8.0
 
     axes = {}
     for item in args.grid:
@@ -133,23 +162,24 @@ def main():
     for t in tasks:
         controller.validate(t)
     batch = jax.tree.map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *tasks)
-    x0 = jnp.asarray(dynamics.make_state((0.0, 0.0, float(
+    x0 = jnp.asarray(state.make_state((0.0, 0.0, float(
         dynamics.standing_height(params)))))
     B = len(combos)
-    plant = sim.plant(params, terrain.flat())
-
-    cstate = jax.vmap(lambda tk: controller.init(tk, x0))(batch)
-    command = jax.vmap(lambda cs: controller.command(params, cs.X, cs.U))(cstate)
+    # the plant stands on the ground the tasks' model sees (the strip with --obstacle)
+    plant = sim.prepare(sim_cfg, plants.plant(params, tasks[0].terrain))
+    cond = jax.tree.map(lambda a: jnp.asarray(a, x0.dtype), sim_cfg.conditions())
     keys = jax.random.split(jax.random.PRNGKey(0), B)
-    carry = sim.Carry(jnp.tile(x0, (B, 1)), cstate, command, keys)
-    tick = jax.jit(jax.vmap(sim.make_tick(controller, sim_cfg), in_axes=(None, 0, 0, None)))
+    carry = jax.vmap(lambda tk, key: sim.initial_carry(controller, sim_cfg, tk, plant, x0,
+                                                       key))(batch, keys)
+    tick = jax.jit(jax.vmap(sim.make_tick(controller, sim_cfg),
+                            in_axes=(None, 0, None, 0, None)))
 
     ticks = int(round(args.duration / cfg.dt))
     Xs, modes, thrusts = [], [], []
     start = time.perf_counter()
     compile_s = None
     for i in range(ticks):
-        carry, log = tick(plant, batch, carry, jnp.asarray(i * cfg.dt))
+        carry, log = tick(plant, batch, cond, carry, jnp.asarray(i * cfg.dt))
         log = jax.device_get((log.X, log.mode, log.thrust))
         if compile_s is None:
             compile_s = time.perf_counter() - start
@@ -166,10 +196,10 @@ def main():
     t = (np.arange(X.shape[1]) + 1) * sim_cfg.plant_dt
     rows = []
     for b, k in enumerate(combos):
-        ref = np.asarray(jax.vmap(lambda tt: mpc.reference_position(tasks[b].reference,
+        ref = np.asarray(jax.vmap(lambda tt: task_lib.reference_position(tasks[b].reference,
                                                                     tt)[0])(t))
-        m = metrics(X[b], mode[b], thrust[b], ref, sim_cfg.plant_dt,
-                    float(params.thrust_min))
+        m = robot_metrics(X[b], mode[b], thrust[b], ref, sim_cfg.plant_dt,
+                          float(params.thrust_min))
         if args.obstacle:
             m.update(obstacle_metrics(X[b], mode[b], sim_cfg.plant_dt, tasks[b]))
         rows.append({"knobs": {n: k[n] for n in axes}, **m})
@@ -181,7 +211,7 @@ def main():
         "iterations": args.iterations, "rho": args.rho,
         "inner_loop": not args.direct_vanes, "obstacle": args.obstacle, "robots": B,
         "compile_s": compile_s, "loop_s": loop_s, "defaults": DEFAULTS, "grid": axes,
-        "results": rows})
+        "results": rows}, args)
 
 
 if __name__ == "__main__":

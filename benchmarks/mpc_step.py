@@ -1,7 +1,7 @@
 """Benchmark of the CI-MPC: tick latency, compile time, closed-loop speed, batch throughput.
 
     python benchmarks/mpc_step.py                 # CPU, float64 and float32
-    python benchmarks/mpc_step.py --duration 2 --sizes 1 16   # smoke run
+    python benchmarks/mpc_step.py --smoke --dtypes float64    # CI: tiny, to a temp folder
 
 Writes benchmarks/results/mpc_step_<backend>.json with
 - tick latency of the jitted `Controller.step` (median, p99, iterations per tick),
@@ -11,9 +11,14 @@ Writes benchmarks/results/mpc_step_<backend>.json with
 - closed-loop simulation speed (simulated seconds per wall second, plant at 5 ms);
 - batched throughput: controllers stepped per second for 1 .. 4096 robots (vmapped; on
   CPU batches above 256 run as chunks of 256, see contact_step.py).
+
+Each of the three programs (the closed-loop tick, `Controller.step`, its vmap) is jitted
+once and shared by both scenarios and every batch size of one chunk. `--smoke`: 0.09 s
+of closed loop (3 ticks), one batch of 2, no compile-time measurement.
 """
 
 import argparse
+import dataclasses
 import os
 import subprocess
 import sys
@@ -28,35 +33,49 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import write  # noqa: E402
+from _timing import add_output_args, cast, write  # noqa: E402
 
-from dash_jax import DashParams, mpc, scenarios, sim  # noqa: E402
+from dash_jax import DashParams, metrics, mpc, scenarios, sim  # noqa: E402
 
 CHUNK = 256
+SMOKE = {"duration": 0.09, "sizes": [2]}
 
 
-def _cast(tree, dtype):
-    return jax.tree.map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(
-        jnp.asarray(a).dtype, jnp.floating) else a, tree)
+@dataclasses.dataclass(frozen=True)
+class Programs:
+    """The jitted programs of the benchmark, each compiled once per dtype and shape."""
+
+    controller: mpc.Controller
+    tick: object  # sim.make_tick, jitted
+    step: object  # Controller.step, jitted
+    batched_step: object  # vmap of Controller.step over states and controller states, jitted
+
+    @staticmethod
+    def make(controller):
+        return Programs(controller, jax.jit(sim.make_tick(controller, sim.SimConfig())),
+                        jax.jit(controller.step),
+                        jax.jit(jax.vmap(controller.step, in_axes=(None, 0, None, 0))))
 
 
-def closed_loop(params, name, duration):
-    controller = mpc.Controller(mpc.MPCConfig())
+def closed_loop(programs, params, name, duration, compiled):
+    controller = programs.controller
     sc = scenarios.SCENARIOS[name](params, duration=duration)
     start = time.perf_counter()
-    res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration)
+    res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration,
+                       tick_fn=programs.tick)
     wall = time.perf_counter() - start
-    s = sim.summarize(res)
-    return sc, res, {"simulated_s": sc.duration, "wall_s_including_compile": wall,
+    s = metrics.summarize(res)
+    return sc, res, {"simulated_s": sc.duration, "wall_s": wall,
+                     "wall_includes_compile": not compiled,
                      "real_time_factor_after_compile": s["real_time_factor"],
                      "hops": s["hops"]}
 
 
-def tick_latency(params, sc, res, dtype):
+def tick_latency(programs, sc, res, dtype):
     """Replay the run's measured states through the jitted controller, in order."""
-    controller = mpc.Controller(mpc.MPCConfig())
-    task = _cast(sc.task, dtype)
-    step = jax.jit(controller.step)
+    controller = programs.controller
+    task = cast(sc.task, dtype)
+    step = programs.step
     n = int(round(controller.config.dt / res.plant_dt))
     states = np.asarray(res.X[n - 1::n], dtype)
     x0 = jnp.asarray(sc.x0, dtype)
@@ -95,15 +114,15 @@ def compile_time(cache_dir):
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def throughput(params, sc, res, sizes, dtype, out):
-    controller = mpc.Controller(mpc.MPCConfig())
-    task = _cast(sc.task, dtype)
+def throughput(programs, sc, res, sizes, dtype, out):
+    controller = programs.controller
+    task = cast(sc.task, dtype)
     gpu = jax.devices()[0].platform == "gpu"
     n = int(round(controller.config.dt / res.plant_dt))
     pool = np.asarray(res.X[n - 1::n], dtype)
     x0 = jnp.asarray(sc.x0, dtype)
     cs0 = controller.init(task, x0)
-    step = jax.jit(jax.vmap(controller.step, in_axes=(None, 0, None, 0)))
+    step = programs.batched_step
     for size in sizes:
         chunk = size if gpu else min(size, CHUNK)
         X = jnp.asarray(pool[np.arange(size) % len(pool)])
@@ -119,29 +138,35 @@ def throughput(params, sc, res, sizes, dtype, out):
     return out
 
 
-def run(duration: float, sizes, skip_compile: bool):
+def run(args):
     params = DashParams.default()
     cfg = mpc.MPCConfig()
+    duration = args.duration if args.duration is not None else (
+        SMOKE["duration"] if args.smoke else 6.0)
+    sizes = args.sizes or (SMOKE["sizes"] if args.smoke else [1, 16, 256, 1024, 4096])
+    skip_compile = args.skip_compile or args.smoke
+    dtypes = [jnp.dtype(d) for d in args.dtypes]
     results = {"mpc": {"horizon": cfg.horizon, "dt": cfg.dt, "iterations": cfg.iterations,
                        "solver": cfg.contact.solver},
                "closed_loop_duration_s": duration}
     try:
-        _run(params, results, duration, sizes, skip_compile)
+        _run(Programs.make(mpc.Controller(cfg)), params, results, duration, sizes,
+             skip_compile, dtypes)
     finally:  # a partial run (time limit: send SIGINT) still writes what it measured
         results["note"] = ("tick latency replays the closed-loop states; the goal is a "
                            "median of 2 ms on the CPU (15 x inside the 30 ms tick)")
-        write("mpc_step", results)
+        write("mpc_step", results, args)
 
 
-def _run(params, results, duration, sizes, skip_compile):
+def _run(programs, params, results, duration, sizes, skip_compile, dtypes):
     loops = {}
-    for name in ("hop", "traverse"):
-        sc, res, info = closed_loop(params, name, duration)
+    for i, name in enumerate(("hop", "traverse")):
+        sc, res, info = closed_loop(programs, params, name, duration, compiled=i > 0)
         loops[name] = (sc, res)
         results[f"closed_loop_{name}"] = info
-        for dtype in (jnp.float64, jnp.float32):
-            key = f"tick_{name}_{jnp.dtype(dtype).name}"
-            results[key] = tick_latency(params, sc, res, dtype)
+        for dtype in dtypes:
+            key = f"tick_{name}_{dtype.name}"
+            results[key] = tick_latency(programs, sc, res, dtype)
             print(key, results[key], flush=True)
     if not skip_compile:
         with tempfile.TemporaryDirectory() as cache:
@@ -150,18 +175,21 @@ def _run(params, results, duration, sizes, skip_compile):
         results["compile_s"] = {"cold": cold, "persistent_cache": warm}
         print("compile", results["compile_s"], flush=True)
     sc, res = loops["hop"]
-    for dtype in (jnp.float64, jnp.float32):
-        key = f"throughput_{jnp.dtype(dtype).name}"
+    for dtype in dtypes:
+        key = f"throughput_{dtype.name}"
         results[key] = {}
-        throughput(params, sc, res, sizes, dtype, results[key])
+        throughput(programs, sc, res, sizes, dtype, results[key])
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--duration", type=float, default=6.0,
-                        help="closed-loop seconds per scenario")
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 16, 256, 1024, 4096])
+    parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser.add_argument("--duration", type=float, default=None,
+                        help="closed-loop seconds per scenario (default 6; smoke 0.09)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=None,
+                        help="batch sizes (default 1 16 256 1024 4096; smoke 2)")
+    parser.add_argument("--dtypes", nargs="+", choices=("float64", "float32"),
+                        default=["float64", "float32"])
     parser.add_argument("--skip-compile", action="store_true",
-                        help="skip the cold / cached compile-time measurement")
-    args = parser.parse_args()
-    run(args.duration, args.sizes, args.skip_compile)
+                        help="skip the cold / cached compile-time measurement (smoke: "
+                             "always skipped)")
+    run(parser.parse_args())

@@ -1,6 +1,7 @@
 """dash_jax's FDDP against Crocoddyl's on DASH's flight-only rigid body.
 
     pip install '.[bench]' && python benchmarks/vs_crocoddyl.py
+    python benchmarks/vs_crocoddyl.py --smoke     # CI: tiny, to a temp folder
 
 The same problem in both: a 6-DoF free flyer (Pinocchio's SE(3) state, body-frame twist,
 body-wrench input u = [F, tau] with full actuation), the paper's horizon N = 20 and
@@ -9,8 +10,14 @@ and weighted-quadratic costs on the state difference log6(M_ref^-1 M), v - v_ref
 u - u_hover. Writes benchmarks/results/vs_crocoddyl_<backend>.json with the optimal
 costs, per-iteration times, iterations to converge, warm-started 5-iteration solve times
 (all measured in the same run, ratios included) and batched dash_jax throughput.
+
+Without crocoddyl a full run stops at once (exit 2: it would compare nothing). A smoke
+run (`--smoke`: 1 and 2 iterations instead of 1, 5 and 10, a batch of 2, 2 repetitions)
+then runs dash_jax's side only and records that crocoddyl was skipped.
 """
 
+import argparse
+import os
 import sys
 import time
 
@@ -21,8 +28,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _timing import timeit, write  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import add_output_args, timeit, write  # noqa: E402
 
 from dash_jax import DashParams, ilqr, quat  # noqa: E402
 from dash_jax.dynamics import skew  # noqa: E402
@@ -40,6 +47,13 @@ W_STATE = np.array([10.0] * 3 + [5.0] * 3 + [1.0] * 3 + [0.5] * 3)
 W_TERMINAL = 10.0 * W_STATE
 W_CONTROL = np.array([0.01] * 3 + [1.0] * 3)
 U_HOVER = np.array([0.0, 0.0, MASS * G, 0.0, 0.0, 0.0])  # zero with G = 0
+# fixed: iteration budgets timed (per-iteration cost from the first and last); warm: the
+# budget of the warm-started solve (one of `fixed`); batch: robots side by side, solved
+# with `batch_iterations`
+FULL = {"fixed": (1, 5, 10), "warm": 5, "generic": (1, 10), "batches": (1, 64, 1024, 8192),
+        "batch_iterations": 10, "repeats": 30}
+SMOKE = {"fixed": (1, 2), "warm": 2, "generic": (1, 2), "batches": (2,),
+         "batch_iterations": 2, "repeats": 2}
 
 
 # ------------------------------------------------------------------ SE(3) in JAX ------
@@ -172,7 +186,30 @@ def crocoddyl_problem(x0):
     return crocoddyl.SolverFDDP(problem)
 
 
-def run():
+def have_crocoddyl() -> bool:
+    try:
+        import crocoddyl  # noqa: F401
+        import pinocchio  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def per_iteration(times: dict) -> float:
+    """Seconds per iteration from the solve times {budget: seconds} of the smallest and
+    largest budget (what the budgets share, setup and the first iteration, cancels)."""
+    lo, hi = min(times), max(times)
+    return (times[hi] - times[lo]) / (hi - lo)
+
+
+def run(args):
+    sizes = SMOKE if args.smoke else FULL
+    croc = have_crocoddyl()
+    if not croc and not args.smoke:
+        print("vs_crocoddyl: crocoddyl is not installed (pip install '.[bench]'); nothing to "
+              "compare against. --smoke runs dash_jax's side only.", file=sys.stderr)
+        raise SystemExit(2)
+    repeats = sizes["repeats"]
     out = {"horizon": N, "dt": DT}
     x0 = initial_state()
     U0 = np.tile(U_HOVER, (N, 1))
@@ -183,35 +220,35 @@ def run():
     out["dash_jax_iterations"] = int(sol.iterations)
     out["dash_jax_status"] = int(sol.status)
 
-    fixed = {}
-    for iters in (1, 5, 10):
+    def fixed_budget(problem, iters):
         c = ilqr.ILQRConfig(max_iterations=iters, tolerance=0.0, mu_init=1e-9)
-        f = jax.jit(lambda x0, U, c=c: ilqr.solve(PROBLEM, x0, U, X_REF, c).U)
-        fixed[iters] = timeit(f, jnp.asarray(x0), jnp.asarray(U0), repeats=30)
-    per_iter = (fixed[10]["median_s"] - fixed[1]["median_s"]) / 9
+        return jax.jit(lambda x0, U: ilqr.solve(problem, x0, U, X_REF, c).U)
+
+    solvers = {iters: fixed_budget(PROBLEM, iters) for iters in sizes["fixed"]}
+    fixed = {iters: timeit(f, jnp.asarray(x0), jnp.asarray(U0), repeats=repeats)
+             for iters, f in solvers.items()}
+    per_iter = per_iteration({k: v["median_s"] for k, v in fixed.items()})
     out["dash_jax_per_iteration_s"] = per_iter
-    generic = {}
-    for iters in (1, 10):
-        c = ilqr.ILQRConfig(max_iterations=iters, tolerance=0.0, mu_init=1e-9)
-        f = jax.jit(lambda x0, U, c=c: ilqr.solve(PROBLEM_GENERIC, x0, U, X_REF, c).U)
-        generic[iters] = timeit(f, jnp.asarray(x0), jnp.asarray(U0), repeats=30)
-    out["dash_jax_per_iteration_generic_hessian_s"] = (
-        generic[10]["median_s"] - generic[1]["median_s"]) / 9
+    generic = {iters: timeit(fixed_budget(PROBLEM_GENERIC, iters), jnp.asarray(x0),
+                             jnp.asarray(U0), repeats=repeats)["median_s"]
+               for iters in sizes["generic"]}
+    out["dash_jax_per_iteration_generic_hessian_s"] = per_iteration(generic)
     out["dash_jax_solve_fixed_iterations"] = {str(k): v for k, v in fixed.items()}
-    # warm start: the converged plan shifted by one knot, 5 iterations
+    # warm start: the converged plan shifted by one knot, a short fixed budget
+    warm_iters = sizes["warm"]
     U_warm = jnp.concatenate([sol.U[1:], sol.U[-1:]])
     x1 = sol.X[1]
-    c5 = ilqr.ILQRConfig(max_iterations=5, tolerance=0.0, mu_init=1e-9)
-    warm = jax.jit(lambda x0, U: ilqr.solve(PROBLEM, x0, U, X_REF, c5).U)
-    out["dash_jax_warm_5_iterations"] = timeit(warm, x1, U_warm, repeats=30)
+    out[f"dash_jax_warm_{warm_iters}_iterations"] = timeit(solvers[warm_iters], x1, U_warm,
+                                                           repeats=repeats)
 
-    # batched throughput of 10-iteration solves
+    # batched throughput of fixed-budget solves
     gpu = jax.devices()[0].platform == "gpu"
-    c10 = ilqr.ILQRConfig(max_iterations=10, tolerance=0.0, mu_init=1e-9)
+    cb = ilqr.ILQRConfig(max_iterations=sizes["batch_iterations"], tolerance=0.0,
+                         mu_init=1e-9)
     batched = jax.jit(jax.vmap(lambda x0: ilqr.solve(PROBLEM, x0, jnp.asarray(U0), X_REF,
-                                                     c10).U))
+                                                     cb).U))
     throughput = {}
-    for n in (1, 64, 1024, 8192):
+    for n in sizes["batches"]:
         X0 = jnp.asarray(np.stack([initial_state(s) for s in range(min(n, 64))]))
         X0 = jnp.tile(X0, (max(1, n // X0.shape[0]), 1))[:n]
         chunk = n if gpu else min(n, 256)
@@ -219,24 +256,23 @@ def run():
         def run_batch(X0, chunk=chunk):
             return [batched(X0[i:i + chunk]) for i in range(0, X0.shape[0], chunk)]
 
-        t = timeit(run_batch, X0, repeats=1 if n >= 1024 else 10,
+        t = timeit(run_batch, X0, repeats=1 if n >= 1024 else min(10, repeats),
                    warmup=0 if n > 1024 else 1)
         throughput[str(n)] = {"solves_per_second": n / t["median_s"], **t, "chunk": chunk}
         print(n, throughput[str(n)], flush=True)
-    out["batched_10_iteration_solves"] = throughput
+    out[f"batched_{sizes['batch_iterations']}_iteration_solves"] = throughput
 
-    try:
-        import crocoddyl  # noqa: F401
-    except ImportError:
-        out["crocoddyl"] = "not installed (pip install crocoddyl)"
-        write("vs_crocoddyl", out)
+    if not croc:
+        out["crocoddyl"] = ("skipped: not installed (pip install '.[bench]'); no comparison "
+                            "was made")
+        print("vs_crocoddyl: crocoddyl is not installed, so only dash_jax's side ran; "
+              "no comparison was made", flush=True)
+        write("vs_crocoddyl", out, args)
         return
     solver = crocoddyl_problem(x0)
-    xs = [solver.problem.x0] * (N + 1)
     us = [U_HOVER.copy() for _ in range(N)]
     xs = solver.problem.rollout(us)
     solver.th_stop = 1e-12
-    t = time.perf_counter()
     solver.solve(xs, us, 100, False, 1e-9)
     out["crocoddyl_cost"] = float(solver.cost)
     out["crocoddyl_iterations"] = int(solver.iter)
@@ -245,28 +281,27 @@ def run():
     def croc_fixed(iters, xs_init, us_init, x_start):
         s = crocoddyl_problem(x_start)
         times = []
-        for _ in range(30):
+        for _ in range(repeats):
             s.th_stop = 1e-300  # run the whole budget
             t = time.perf_counter()
             s.solve(xs_init, us_init, iters, False, 1e-9)
             times.append(time.perf_counter() - t)
-        return float(np.median(times)), s
+        return float(np.median(times))
 
-    t1, _ = croc_fixed(1, xs, us, x0)
-    t10, _ = croc_fixed(10, xs, us, x0)
-    out["crocoddyl_per_iteration_s"] = (t10 - t1) / 9
-    out["crocoddyl_solve_10_iterations_s"] = t10
+    croc_times = {iters: croc_fixed(iters, xs, us, x0) for iters in (min(sizes["fixed"]),
+                                                                      max(sizes["fixed"]))}
+    out["crocoddyl_per_iteration_s"] = per_iteration(croc_times)
+    out[f"crocoddyl_solve_{max(croc_times)}_iterations_s"] = croc_times[max(croc_times)]
     us_warm = [np.asarray(u) for u in solver.us[1:]] + [np.asarray(solver.us[-1])]
     xs_warm = [np.asarray(x) for x in solver.xs[1:]] + [np.asarray(solver.xs[-1])]
-    x1_np = np.asarray(x1)
-    t5, _ = croc_fixed(5, xs_warm, us_warm, x1_np)
-    out["crocoddyl_warm_5_iterations_s"] = t5
+    t_warm = croc_fixed(warm_iters, xs_warm, us_warm, np.asarray(x1))
+    out[f"crocoddyl_warm_{warm_iters}_iterations_s"] = t_warm
     out["ratio_per_iteration_dash_over_crocoddyl"] = per_iter / out["crocoddyl_per_iteration_s"]
-    out["ratio_warm5_dash_over_crocoddyl"] = (out["dash_jax_warm_5_iterations"]["median_s"]
-                                             / t5)
-
-    write("vs_crocoddyl", out)
+    out[f"ratio_warm{warm_iters}_dash_over_crocoddyl"] = (
+        out[f"dash_jax_warm_{warm_iters}_iterations"]["median_s"] / t_warm)
+    write("vs_crocoddyl", out, args)
 
 
 if __name__ == "__main__":
-    run()
+    run(add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+        .parse_args())
