@@ -410,7 +410,7 @@ def main(argv=None) -> int:
     _add_sim_options(p, None)
     p.add_argument("--trials", type=int, default=64)
     p.add_argument("--batch", type=int, default=None,
-                   help="trials per compiled batch (default: 16 per CPU, 256 per GPU)")
+                   help="trials per compiled batch (default: 4 per CPU, 256 per GPU)")
     p.add_argument("--replay", type=int, default=None, metavar="SEED",
                    help="rerun the trial of this seed with plots")
     p.add_argument("--nominal", action="store_true",

@@ -20,8 +20,9 @@ A batch of trials is one jitted, vmapped program (`sim.make_run`); its leading a
 sharded over every local device with `jax.sharding` (one code path for one CPU, one GPU
 or several GPUs; several hosts: start each with `jax.distributed.initialize()` and the
 same arguments, and every process runs its share of `jax.devices()`). On a CPU the batch
-runs in chunks of `cpu_chunk` trials: vmapped LU solves of larger batches stall XLA's CPU
-thread pool. Each trial's traces become a `sim.SimResult`; success means every acceptance
+runs in batches of 4 trials by default: a batch of 25 stalled XLA's CPU thread pool
+(both intra-op threads waiting inside the vmapped LU solves, no progress for minutes),
+while batches of 3 and 4 ran in the tests. Each trial's traces become a `sim.SimResult`; success means every acceptance
 check of the scenario (`scenarios.check`, "no crash" included) passes.
 """
 
@@ -238,8 +239,8 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         out_dir: str | None = None, progress=None, dtype=jnp.float64) -> dict:
     """Run `trials` trials of scenario `name` with seeds seed .. seed + trials - 1.
 
-    batch: trials per compiled batch (default: 16 per device on a CPU, 256 per device
-    otherwise); out_dir: the JSON report is rewritten there after every batch (partial
+    batch: trials per compiled batch (default: 4 per device on a CPU, see the module
+    docstring, 256 per device otherwise); out_dir: the JSON report is rewritten there after every batch (partial
     results); progress(done, total): called after every batch. Returns the report
     (`report`)."""
     if name not in scenarios.SCENARIOS:
@@ -254,7 +255,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     params = DashParams.default().astype(dtype)
     ndev = len(jax.local_devices())
     cpu = jax.local_devices()[0].platform == "cpu"
-    batch = batch or (16 if cpu else 256) * ndev
+    batch = batch or (4 if cpu else 256) * ndev
     runner = Runner(controller, config, ticks)
     results, start = [], time.perf_counter()
     for first in range(0, trials, batch):
