@@ -19,11 +19,11 @@ The controller keeps the nominal parameters (`DashParams.default()`).
 A batch of trials is one jitted, vmapped program (`sim.make_run`); its leading axis is
 sharded over every local device with `jax.sharding` (one code path for one CPU, one GPU
 or several GPUs; several hosts: start each with `jax.distributed.initialize()` and the
-same arguments, and every process runs its share of `jax.devices()`). On a CPU the batch
-runs in batches of 4 trials by default: a batch of 25 stalled XLA's CPU thread pool
-(both intra-op threads waiting inside the vmapped LU solves, no progress for minutes),
-while batches of 3 and 4 ran in the tests. Each trial's traces become a `sim.SimResult`; success means every acceptance
-check of the scenario (`scenarios.check`, "no crash" included) passes.
+same arguments, and every process runs its share of `jax.devices()`). On a CPU trials
+run in batches of 4 by default: a batch of 25 stalled XLA's CPU thread pool (both
+intra-op threads waiting inside the vmapped LU solves, no progress for minutes), while
+batches of 3 and 4 ran. Each trial's traces become a `sim.SimResult`; success means
+every acceptance check of the scenario (`scenarios.check`, "no crash" included) passes.
 """
 
 from __future__ import annotations
@@ -240,9 +240,9 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     """Run `trials` trials of scenario `name` with seeds seed .. seed + trials - 1.
 
     batch: trials per compiled batch (default: 4 per device on a CPU, see the module
-    docstring, 256 per device otherwise); out_dir: the JSON report is rewritten there after every batch (partial
-    results); progress(done, total): called after every batch. Returns the report
-    (`report`)."""
+    docstring, 256 per device otherwise); out_dir: the JSON report is rewritten there
+    after every batch (partial results); progress(done, total): called after every
+    batch. Returns the report (`report`)."""
     if name not in scenarios.SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
     if trials < 1:
