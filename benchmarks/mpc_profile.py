@@ -15,7 +15,7 @@ the measured state, as `Controller.solve` and `ilqr.solve_box` do), times:
   model along a perturbation of the current plan, so it meets the plan's contacts;
 - line_search_merit: the augmented cost of those trials (what the acceptance test uses);
 - linearize: the vmapped Jacobians (jacrev through the LCP's custom_vjp);
-- cost_terms: the cost derivatives (`ilqr._cost_terms`, private: no public twin);
+- cost_terms: the cost derivatives (`ilqr.cost_terms`);
 - tick: a whole `Controller.step`.
 
 The backward pass (Riccati and box QP) is what an iteration costs beyond these. The JSON
@@ -101,7 +101,7 @@ def run(args):
         "line_search_trials": (trials, X0, U0, first.K, first.k),
         "line_search_merit": (merit, X_try, U_try),
         "linearize": (lambda X, U: ilqr.linearize(prob)(X, U, data), X0, U0),
-        "cost_terms": (lambda X, U: ilqr._cost_terms(prob, X, U, data, lam, penalty), X0, U0),
+        "cost_terms": (lambda X, U: ilqr.cost_terms(prob, X, U, data, lam, penalty), X0, U0),
         "tick": (ctrl.step, task, x0, t0, cs),
     }
     results = {"iterations_per_tick": cfg.iterations, "horizon": cfg.horizon,

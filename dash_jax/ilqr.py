@@ -266,8 +266,9 @@ def _augmented_running(problem: Problem, x, u, k, data, lam, penalty):
     return problem.running(x, u, k, data) + _penalty(problem, x, u, k, data, lam, penalty)
 
 
-def _cost_terms(problem: Problem, X, U, data, lam, penalty):
-    """Derivatives of the augmented cost at every knot in the tangent space."""
+def cost_terms(problem: Problem, X, U, data, lam, penalty):
+    """Derivatives of the augmented cost at every knot in the tangent space (the
+    quadratic model of the backward pass), for multipliers lam [N, nc] and penalty."""
     ks = jnp.arange(problem.horizon)
 
     def second_order(f, z):
@@ -487,7 +488,7 @@ def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, p
     def body(s: _State):
         gaps = _gaps(problem, x0, s.X, s.U, data)
         A, B = lin(s.X, s.U, data)
-        terms = _cost_terms(problem, s.X, s.U, data, lam, penalty)
+        terms = cost_terms(problem, s.X, s.U, data, lam, penalty)
 
         def try_mu(carry):
             mu, _ = carry
@@ -649,4 +650,4 @@ def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
 
 
 __all__ = ["Problem", "ILQRConfig", "ILQRSolution", "ILQRStatus", "solve", "solve_box",
-           "linearize", "rollout", "forward_pass", "total_cost", "box_qp"]
+           "linearize", "rollout", "forward_pass", "cost_terms", "total_cost", "box_qp"]
