@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from dash_jax import DashParams, montecarlo, mpc, scenarios, sim
+from dash_jax import DashParams, montecarlo, mpc, scenarios, sim, state
 
 SMALL = mpc.Controller(mpc.MPCConfig(horizon=5, iterations=2))
 
@@ -42,7 +42,7 @@ def test_build_applies_the_plant_errors_not_the_controllers(params):
                                                        * f["mass_scale"])
     assert float(pl.params.c4) == pytest.approx(float(params.c4) * f["vane_scale"])
     assert float(cond.state_delay) == f["state_delay"]
-    np.testing.assert_allclose(x0[8:11], f["start_velocity"])
+    np.testing.assert_allclose(state.velocity(x0), f["start_velocity"])
     assert np.asarray(sc.task.terrain.box_half_size)[0, 0] == pytest.approx(
         f["strip_length"] / 2)
 
