@@ -72,12 +72,16 @@ class Distributions:
 
     @staticmethod
     def nominal() -> Distributions:
-        """No randomness: every trial is the nominal scenario in the ideal loop."""
-        z = (0.0, 0.0)
-        one = (1.0, 1.0)
-        return Distributions(one, one, one, one, (1.0, 1.0), one, one, z, z,
-                             (0.0,) * 5, z, 0.0, 0.0, 0.0, (1.0, 1.0), (0.3, 0.3),
-                             (5.2, 5.2), (0.3, 0.3))
+        """No randomness: every trial is the nominal scenario in the ideal loop (the
+        traverse strip 0.3 m long, its keep-out reached after 5.2 s at 0.3 m/s)."""
+        one, zero = (1.0, 1.0), (0.0, 0.0)
+        mu = float(DashParams.default().friction)
+        return Distributions(
+            mass_scale=one, inertia_scale=one, spring_scale=one, damping_scale=one,
+            friction=(mu, mu), thrust_scale=one, vane_scale=one, latency=zero,
+            state_delay=zero, noise_max=(0.0,) * 5, motor_time_constant=zero,
+            start_speed=0.0, start_tilt=0.0, push_speed=0.0, speed=(0.3, 0.3),
+            traverse_lead=(5.2, 5.2), strip_length=(0.3, 0.3))
 
 
 # [m] the strip's keep-out reaches this far beyond the strip at ground level
