@@ -24,7 +24,7 @@ jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, write  # noqa: E402
 
-from dash_jax import DashParams, metrics, mpc, plants, scenarios, sim  # noqa: E402
+from dash_jax import DashParams, mpc, plants, scenarios, sim  # noqa: E402
 
 KINDS = {"lcp": plants.LCPPlant, "mujoco": plants.MuJoCoPlant, "mjx": plants.MJXPlant}
 
@@ -53,12 +53,8 @@ def main(argv=None):
         res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration, config,
                            tick_fn=tick)
         wall = time.perf_counter() - start
-        summary = metrics.summarize(res)
-        if name == "traverse":
-            summary.update(scenarios.phases_around(res, sc))
-        checks = scenarios.check(name, summary)
-        summary["checks"] = {k: {"value": v, "passed": bool(ok)} for k, (v, ok) in
-                             checks.items()}
+        summary = scenarios.evaluate(name, res, sc)
+        checks = {k: (c["value"], c["passed"]) for k, c in summary["checks"].items()}
         summary["wall_s"] = wall
         out["scenarios"][name] = summary
         print(f"{name}: {duration} s simulated in {wall:.1f} s, checks "

@@ -90,7 +90,7 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
     import jax
     import numpy as np
 
-    from dash_jax import DashParams, metrics, mpc, plants, scenarios, sim
+    from dash_jax import DashParams, mpc, plants, scenarios, sim
 
     params = DashParams.default().validate() if params is None else params
     scenario = scenarios.SCENARIOS[name](params, **scenario_kwargs(args, name, duration))
@@ -112,11 +112,7 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
     result = sim.simulate(controller, scenario.task, plant, x0, scenario.duration, config,
                           seed=args.seed, progress=_progress(name, args.quiet, config.plant_dt),
                           tick_fn=tick_fn)
-    summary = metrics.summarize(result)
-    if name == "traverse":
-        summary.update(scenarios.phases_around(result, scenario))
-    summary["checks"] = {k: {"value": v, "passed": bool(ok)} for k, (v, ok) in
-                         scenarios.check(name, summary).items()}
+    summary = scenarios.evaluate(name, result, scenario)
     summary["loop"] = {"plant": args.plant, "plant_dt_s": config.plant_dt,
                        **{f.name: getattr(config, f.name) for f in dataclasses.fields(config)
                           if f.name not in ("gains", "plant_kind", "plant_dt")}}
@@ -356,7 +352,7 @@ def _replay(args, out) -> int:
     """Rerun one Monte Carlo trial by its seed, with the scenario's summary and plots."""
     import json
 
-    from dash_jax import DashParams, metrics, montecarlo, mpc, plots, scenarios, sim
+    from dash_jax import DashParams, montecarlo, mpc, plots, scenarios, sim
 
     dist = (montecarlo.Distributions.nominal() if args.nominal
             else montecarlo.Distributions())
@@ -371,11 +367,7 @@ def _replay(args, out) -> int:
     result = sim.simulate(controller, sc.task, pl, x0, duration, config, seed=args.replay,
                           progress=_progress(args.scenario, args.quiet, config.plant_dt),
                           conditions=cond)
-    summary = metrics.summarize(result)
-    if args.scenario == "traverse":
-        summary.update(scenarios.phases_around(result, sc))
-    summary["checks"] = {k: {"value": v, "passed": bool(ok)} for k, (v, ok) in
-                         scenarios.check(args.scenario, summary).items()}
+    summary = scenarios.evaluate(args.scenario, result, sc)
     summary["trial"] = trial.factors
     name = f"{args.scenario}_seed{args.replay}"
     folder = os.path.join(out, name)

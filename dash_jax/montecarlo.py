@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dash_jax import metrics, mpc, plants, quat, scenarios, sim, state
+from dash_jax import mpc, plants, quat, scenarios, sim, state
 from dash_jax.params import DashParams
 
 MOVING = ("fly", "traverse")
@@ -219,14 +219,10 @@ class Runner:
         return jax.tree.map(lambda a: a[:b], logs)
 
 
-def evaluate(name: str, trial: Trial, sc, pl, logs, config, mpc_dt) -> dict:
-    """Summary, checks and outcome of one trial from its stacked TickLog."""
-    res = sim.result_from_logs(logs, sc.task, pl, config, mpc_dt)
-    summary = metrics.summarize(res)
-    if name == "traverse":
-        summary.update(scenarios.phases_around(res, sc))
-    checks = scenarios.check(name, summary)
-    failed = [k for k, (_, ok) in checks.items() if not ok]
+def evaluate(name: str, trial: Trial, sc, result: sim.SimResult) -> dict:
+    """Summary, checks and outcome of one trial's run (`scenarios.evaluate`)."""
+    summary = scenarios.evaluate(name, result, sc)
+    failed = [k for k, c in summary["checks"].items() if not c["passed"]]
     return {"seed": trial.seed, "success": not failed, "crashed": summary["crashed"],
             "crash_reason": summary["crash_reason"], "failed_checks": failed,
             "factors": trial.factors,
@@ -276,7 +272,8 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         logs = runner(pl, task, cond, x0, keys)
         for j, (t, (sc, p, _, _)) in enumerate(zip(drawn, built, strict=True)):
             one = jax.tree.map(lambda a, j=j: a[j], logs)
-            results.append(evaluate(name, t, sc, p, one, config, controller.config.dt))
+            res = sim.result_from_logs(one, sc.task, p, config, controller.config.dt)
+            results.append(evaluate(name, t, sc, res))
         rep = report(name, results, duration, dist, config, time.perf_counter() - start)
         if out_dir is not None:
             write_report(rep, out_dir)

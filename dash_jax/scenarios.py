@@ -144,6 +144,18 @@ def phases_around(result: sim.SimResult, scenario: Scenario,
                            min_flight)
 
 
+def evaluate(name: str, result: sim.SimResult, scenario: Scenario) -> dict:
+    """`metrics.summarize` of a run of scenario `name`, with the strip passage for
+    traverse and the acceptance checks under "checks": {criterion: {"value",
+    "passed"}}."""
+    summary = metrics.summarize(result)
+    if name == "traverse":
+        summary.update(phases_around(result, scenario))
+    summary["checks"] = {k: {"value": v, "passed": ok}
+                         for k, (v, ok) in check(name, summary).items()}
+    return summary
+
+
 HOP_RATE = 1.5  # [hops/s] hopping in place: 15 hops in 10 s (about 0.6 s per hop)
 TRAVERSE_HOPS = 3  # hops before and after the strip
 
@@ -181,7 +193,7 @@ def check(name: str, summary: dict) -> dict:
     return {k: (float(v), bool(ok)) for k, (v, ok) in out.items()}
 
 
-__all__ = ["Scenario", "SCENARIOS", "hop", "hover", "fly", "traverse", "check",
+__all__ = ["Scenario", "SCENARIOS", "hop", "hover", "fly", "traverse", "check", "evaluate",
            "phases_around", "strip_zone", "STRIP_DEPTH", "STRIP_RADIUS", "STRIP_END",
            "HOP_APEX", "HOP_RATE", "TRAVERSE_HOPS",
            "OBSTACLE_SLOTS", "CRUISE_HEIGHT", "DURATIONS"]

@@ -242,6 +242,25 @@ def _delayed(history, cond: Conditions, config: SimConfig):
     return history[k], k * config.plant_dt
 
 
+def control(controller: mpc.Controller, config: SimConfig, task, cond: Conditions,
+            history, cstate, key, t):
+    """The MPC's part of a tick: the delayed, noisy state into `Controller.step`.
+    Returns (Command, ControllerState, ControlInfo, key, key for the substeps)."""
+    key, sub, inner = jax.random.split(key, 3)
+    x_seen, age = _delayed(history, cond, config)
+    y = measure(x_seen, sub, cond.noise)
+    command, cstate, info = controller.step(task, y, t, cstate, t - age)
+    return command, cstate, info, key, inner
+
+
+def actuate_measured(task, pl: Plant, cond: Conditions, act: Actuators, cmd, x, key,
+                     config: SimConfig):
+    """`actuate` on the IMU's noisy view of x; returns (u, Actuators, key)."""
+    key, sub = jax.random.split(key)
+    u, act = actuate(task, pl, cond, act, cmd, measure(x, sub, cond.noise), config)
+    return u, act, key
+
+
 def make_tick(controller: mpc.Controller, config: SimConfig):
     """tick(plant, task, cond, carry, t) -> (carry, TickLog); pure, jit it once per
     configuration (for a plant kind that is jittable)."""
@@ -252,9 +271,8 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
     def substep(pl: Plant, task, cond, carry, inputs):
         pstate, history, act, key = carry
         cmd, t = inputs
-        key, sub = jax.random.split(key)
-        x = kind.observe(pstate)
-        u, act = actuate(task, pl, cond, act, cmd, measure(x, sub, cond.noise), config)
+        u, act, key = actuate_measured(task, pl, cond, act, cmd, kind.observe(pstate), key,
+                                       config)
         pstate, out = kind.step(pl, pstate, u, pdt)
         pstate = kind.add_velocity(pstate, plants.pushes_due(pl, t, pdt))
         x_next = kind.observe(pstate)
@@ -263,10 +281,9 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
                                               out.body_clearance)
 
     def tick(pl: Plant, task: task_lib.Task, cond: Conditions, carry: Carry, t):
-        key, sub, inner = jax.random.split(carry.key, 3)
-        x_seen, age = _delayed(carry.history, cond, config)
-        y = measure(x_seen, sub, cond.noise)
-        command, cstate, info = controller.step(task, y, t, carry.controller, t - age)
+        command, cstate, info, key, inner = control(controller, config, task, cond,
+                                                    carry.history, carry.controller,
+                                                    carry.key, t)
         times = t + pdt * jnp.arange(n, dtype=carry.history.dtype)
         hold = times - t < cond.actuation_latency - 1e-9
         cmds = jax.tree.map(lambda old, new: jnp.where(
@@ -292,26 +309,15 @@ def make_host_tick(controller: mpc.Controller, config: SimConfig):
     pdt = config.plant_dt
     kind = config.plant_kind
 
-    @jax.jit
-    def control(task, cond, history, cstate, key, t):
-        key, sub, inner = jax.random.split(key, 3)
-        x_seen, age = _delayed(history, cond, config)
-        y = measure(x_seen, sub, cond.noise)
-        command, cstate, info = controller.step(task, y, t, cstate, t - age)
-        return command, cstate, info, key, inner
-
-    @jax.jit
-    def actuators(task, pl, cond, act, cmd, x, key):
-        key, sub = jax.random.split(key)
-        u, act = actuate(task, pl, cond, act, cmd, measure(x, sub, cond.noise), config)
-        return u, act, key
+    jit_control = jax.jit(lambda *a: control(controller, config, *a))
+    actuators = jax.jit(lambda *a: actuate_measured(*a, config))
 
     keep_out = jax.jit(jax.vmap(task_lib.keep_out, in_axes=(None, None, 0)))
 
     def tick(pl: Plant, task: task_lib.Task, cond: Conditions, carry: Carry, t):
         t = float(t)
-        command, cstate, info, key, inner = control(task, cond, carry.history,
-                                                    carry.controller, carry.key, t)
+        command, cstate, info, key, inner = jit_control(task, cond, carry.history,
+                                                        carry.controller, carry.key, t)
         pstate, act, history = carry.plant, carry.actuators, np.asarray(carry.history)
         rows = []
         for i in range(n):
@@ -486,5 +492,6 @@ def result_from_logs(stack: TickLog, task: task_lib.Task, pl: Plant, config: Sim
 
 __all__ = ["SimConfig", "Conditions", "check_conditions", "Actuators", "Carry", "TickLog",
            "SimResult", "simulate", "result_from_logs", "make_tick", "make_run",
-           "make_host_tick", "initial_carry", "prepare", "measure", "actuate",
+           "make_host_tick", "initial_carry", "prepare", "measure", "actuate", "control",
+           "actuate_measured",
            "MOTOR_TIME_CONSTANT", "SERVO_RATE", "NOISE_CHANNELS"]

@@ -83,21 +83,10 @@ def test_a_batched_trial_equals_its_replay(params, small_report):
     sc, pl, cond, x0 = montecarlo.build(trial, "hop", 0.6, DashParams.default())
     res = sim.simulate(SMALL, sc.task, pl, x0, 0.6, sim.SimConfig(), seed=row["seed"],
                        conditions=cond)
-    one = montecarlo.evaluate("hop", trial, sc, pl, _logs_of(res), sim.SimConfig(), 0.03)
+    one = montecarlo.evaluate("hop", trial, sc, res)
     for k in ("hops_per_s", "max_tilt_deg", "horizontal_drift_m"):
         assert one["metrics"][k] == pytest.approx(row["metrics"][k], rel=1e-6, abs=1e-9)
     assert one["success"] == row["success"]
-
-
-def _logs_of(res):
-    """The TickLog of a SimResult, for `evaluate` (n = 6 plant steps per tick)."""
-    n = 6
-    return sim.TickLog(res.X.reshape(-1, n, 15), res.thrust.reshape(-1, n),
-                       res.vanes.reshape(-1, n, 4), res.mode.reshape(-1, n),
-                       res.step_status.reshape(-1, n), res.body_clearance.reshape(-1, n),
-                       res.status, res.solver_status, res.iterations, res.cost,
-                       res.predicted_contact, res.keep_out.reshape(-1, n,
-                                                                   res.keep_out.shape[1]))
 
 
 SHARDED = """
