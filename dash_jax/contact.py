@@ -139,14 +139,13 @@ def build_lcp(params: DashParams, q, v, u, dt, terrain: Terrain,
     """Assemble the step's LCP (module docstring) at configuration q, velocity v."""
     nd = config.friction_directions
     tau = generalized_input(params, q, u)
-    v_free, Mt = dynamics.free_velocity(params, q, v, tau, dt)
     foot = dynamics.foot_position(params, q)
     phi, normal = signed_distance(terrain, foot)
     J = dynamics.foot_jacobian(params, q)
     D = tangent_directions(normal, nd)
     J_lim = dynamics.leg_limit_jacobian(q.dtype)
     G = jnp.concatenate([(normal @ J)[None], D.T @ J, J_lim], axis=0)
-    Minv_Gt = jnp.linalg.solve(Mt, G.T)
+    v_free, _, Minv_Gt = dynamics.free_velocity(params, q, v, tau, dt, extra=G.T)
     A = G @ Minv_Gt
     nz = nd + 4
     Mz = jnp.zeros((nz, nz), q.dtype)

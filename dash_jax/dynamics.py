@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from dash_jax import quat
+from dash_jax import linalg, quat
 from dash_jax.params import DashParams
 from dash_jax.state import NV, Q_LEG, Q_POSITION, Q_QUATERNION, V_ANGULAR, V_LEG, V_LINEAR, split
 
@@ -126,7 +126,7 @@ def generalized_force(params: DashParams, q, force, moment):
 
 def forward_dynamics(params: DashParams, q, v, tau):
     """v_dot (7,) = M^-1 (tau - h): free motion (no contact) under generalised force tau."""
-    return jnp.linalg.solve(mass_matrix(params, q), tau - bias_forces(params, q, v))
+    return linalg.spd_solve(mass_matrix(params, q), tau - bias_forces(params, q, v))
 
 
 def implicit_mass_matrix(params: DashParams, q, dt):
@@ -134,15 +134,20 @@ def implicit_mass_matrix(params: DashParams, q, dt):
     return mass_matrix(params, q).at[V_LEG, V_LEG].add(dt * params.spring_damping)
 
 
-def free_velocity(params: DashParams, q, v, tau, dt):
+def free_velocity(params: DashParams, q, v, tau, dt, extra=None):
     """Velocity after dt with no contact: (M + dt B)(v+ - v) = dt (tau - h(q, v)).
 
     Semi-implicit Euler with the damper implicit, exactly MuJoCo's Euler integrator; the
-    spring and all other forces are explicit. Returns (M + dt B) too, since the contact
-    step reuses it.
+    spring and all other forces are explicit. Returns (v+, M + dt B), or with `extra`
+    (7, m) also (M + dt B)^-1 extra from the same factorization (the contact step's
+    M^-1 G^T): (v+, M + dt B, (M + dt B)^-1 extra).
     """
     Mt = implicit_mass_matrix(params, q, dt)
-    return v + jnp.linalg.solve(Mt, dt * (tau - bias_forces(params, q, v))), Mt
+    rhs = dt * (tau - bias_forces(params, q, v))
+    if extra is None:
+        return v + linalg.spd_solve(Mt, rhs), Mt
+    sol = linalg.spd_solve(Mt, jnp.concatenate([rhs[:, None], extra], axis=1))
+    return v + sol[:, 0], Mt, sol[:, 1:]
 
 
 def free_step(params: DashParams, x, tau, dt):
@@ -174,8 +179,8 @@ def impact_map(params: DashParams, q, v, J):
     stop row at lift-off). The kinetic energy lost is 1/2 (J v)^T (J M^-1 J^T)^-1 (J v).
     """
     M = mass_matrix(params, q)
-    MinvJt = jnp.linalg.solve(M, J.T)
-    lam = -jnp.linalg.solve(J @ MinvJt, J @ v)
+    MinvJt = linalg.spd_solve(M, J.T)
+    lam = -linalg.spd_solve(J @ MinvJt, J @ v)
     return Impact(v + MinvJt @ lam, lam)
 
 

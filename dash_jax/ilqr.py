@@ -41,6 +41,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from dash_jax import linalg
+
 # Fixed thresholds of the algorithm (the tunable ones are ILQRConfig fields).
 # FDDP step with a negative expected change (gaps being closed): accept a cost increase up
 # to this multiple of the predicted one, as Crocoddyl's SolverFDDP (th_acceptnegstep = 2).
@@ -227,24 +229,38 @@ class ILQRSolution(NamedTuple):
 # small helpers
 # --------------------------------------------------------------------------------------
 def linearize(problem: Problem):
-    """A function (X, U, data) -> (A [N, ndx, ndx], B [N, ndx, nu]) of the dynamics'
-    tangent-space Jacobians at every knot, by vmap over jax.jacrev."""
+    """A function (X, U, data) -> (F [N, nx], A [N, ndx, ndx], B [N, ndx, nu]): the
+    dynamics' values F_k = f(X_k, U_k) and their tangent-space Jacobians at every knot.
+
+    One `jax.vjp` of the dynamics per knot (reverse mode, so dynamics with a
+    `custom_vjp` such as the LCP work) gives the value and a pullback; the pullback is
+    vmapped over the rows of the Jacobian of `difference(., F_k)` at F_k, which is
+    `jax.jacrev` of `difference(f(x (+) dx, u + du), F_k)` without a second evaluation
+    of f. The values also give the FDDP defects (`gaps_from_values`)."""
 
     def one(x, u, k, data):
         def f(dx, du):
-            x_next = problem.dynamics(problem.retract(x, dx), u + du, k, data)
-            return problem.difference(x_next, x_ref)
+            return problem.dynamics(problem.retract(x, dx), u + du, k, data)
 
-        x_ref = jax.lax.stop_gradient(problem.dynamics(x, u, k, data))
-        ndx = problem.tangent_size
-        dx0 = jnp.zeros(ndx, x.dtype)
-        return jax.jacrev(f, argnums=(0, 1))(dx0, jnp.zeros_like(u))
+        dx0 = jnp.zeros(problem.tangent_size, x.dtype)
+        y, pullback = jax.vjp(f, dx0, jnp.zeros_like(u))
+        y_ref = jax.lax.stop_gradient(y)
+        rows = jax.jacrev(lambda yy: problem.difference(yy, y_ref))(y_ref)  # [ndx, nx]
+        A, B = jax.vmap(pullback)(rows)
+        return y, A, B
 
     def all_knots(X, U, data):
         ks = jnp.arange(problem.horizon)
         return jax.vmap(one, (0, 0, 0, None))(X[:-1], U, ks, data)
 
     return all_knots
+
+
+def gaps_from_values(problem: Problem, x0, X, F):
+    """Defects [N+1, ndx] from the dynamics' values F [N, nx] at the knots of X:
+    gap_0 = x0 (-) X_0, gap_k+1 = F_k (-) X_k+1."""
+    g = jax.vmap(problem.difference)(F, X[1:])
+    return jnp.concatenate([problem.difference(x0, X[0])[None], g])
 
 
 def _num_constraints(problem: Problem, x, u, data) -> int:
@@ -332,7 +348,12 @@ def box_qp(H, g, lower, upper, x0, iterations: int):
     """min 1/2 x^T H x + g^T x  s.t. lower <= x <= upper, by projected Newton.
 
     Returns (x, free mask, H_ff^-1 restricted to the free set as a dense matrix with zero
-    rows/cols on clamped entries). lax.fori_loop with a fixed count (differentiable).
+    rows/cols on clamped entries). At most `iterations` projected-Newton steps in a
+    `lax.while_loop` that stops at the first step that no trial length improves: the
+    iterate is then a fixed point (the next step would be the same), so stopping there
+    gives the result of the full budget. From a warm start at the last solution that is
+    usually after one or two steps. Forward-mode only (the solver never differentiates
+    it).
     """
     n = g.shape[0]
     eye = jnp.eye(n, dtype=H.dtype)
@@ -342,10 +363,15 @@ def box_qp(H, g, lower, upper, x0, iterations: int):
 
     def free_inverse(free):
         Hf = jnp.where(free[:, None] & free[None, :], H, eye)
-        inv = jnp.linalg.inv(Hf)
+        inv = linalg.cho_solve(linalg.cholesky(Hf), eye)  # Hf is positive definite
         return jnp.where(free[:, None] & free[None, :], inv, 0.0)
 
-    def body(_, x):
+    def cond(carry):
+        _, i, moved = carry
+        return moved & (i < iterations)
+
+    def body(carry):
+        x, i, _ = carry
         grad = g + H @ x
         clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
         free = ~clamped
@@ -354,9 +380,11 @@ def box_qp(H, g, lower, upper, x0, iterations: int):
         trial = jnp.clip(x[None] + candidates[:, None] * step[None], lower, upper)
         values = jax.vmap(objective)(trial)
         best = jnp.argmin(values)
-        return jnp.where(values[best] < objective(x), trial[best], x)
+        improved = values[best] < objective(x)
+        return jnp.where(improved, trial[best], x), i + 1, improved
 
-    x = jax.lax.fori_loop(0, iterations, body, jnp.clip(x0, lower, upper))
+    x, _, _ = jax.lax.while_loop(cond, body, (jnp.clip(x0, lower, upper), jnp.asarray(0),
+                                              jnp.asarray(True)))
     grad = g + H @ x
     clamped = (((x <= lower + BOX_QP_ACTIVE_TOL) & (grad > 0))
                | ((x >= upper - BOX_QP_ACTIVE_TOL) & (grad < 0)))
@@ -391,14 +419,13 @@ def _backward(A, B, terms, gaps, U, lower, upper, mu, k_prev, box_iterations, bo
         Quu = quu + b.T @ Vxx @ b
         Qux = qux + b.T @ Vxx @ a
         Quu_reg = 0.5 * (Quu + Quu.T) + mu * jnp.eye(nu, dtype=Quu.dtype)
-        chol = jnp.linalg.cholesky(Quu_reg)
+        chol = linalg.cholesky(Quu_reg)
         pd = jnp.all(jnp.isfinite(chol))
         if boxed:
             kk, _, inv = box_qp(Quu_reg, Qu, lower - u, upper - u, k_warm, box_iterations)
             KK = -inv @ Qux
         else:  # unbounded: one Cholesky solve for k and K together
-            sol = jax.scipy.linalg.cho_solve((chol, True), jnp.concatenate(
-                [Qu[:, None], Qux], axis=1))
+            sol = linalg.cho_solve(chol, jnp.concatenate([Qu[:, None], Qux], axis=1))
             kk, KK = -sol[:, 0], -sol[:, 1:]
         Vx_new = Qx + KK.T @ Quu @ kk + KK.T @ Qu + Qux.T @ kk
         Vxx_new = Qxx + KK.T @ Quu @ KK + KK.T @ Qux + Qux.T @ KK
@@ -441,8 +468,7 @@ def _gaps(problem: Problem, x0, X, U, data):
     """Defects [N+1, ndx]: gap_0 = x0 (-) X_0, gap_k+1 = f(X_k, U_k) (-) X_k+1."""
     ks = jnp.arange(problem.horizon)
     F = jax.vmap(lambda x, u, k: problem.dynamics(x, u, k, data))(X[:-1], U, ks)
-    g = jax.vmap(problem.difference)(F, X[1:])
-    return jnp.concatenate([problem.difference(x0, X[0])[None], g])
+    return gaps_from_values(problem, x0, X, F)
 
 
 def _expected(bw: _Backward, gaps, X, X_try, problem: Problem, alpha):
@@ -486,8 +512,8 @@ def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, p
         return (~s.done) & (s.iteration < config.max_iterations)
 
     def body(s: _State):
-        gaps = _gaps(problem, x0, s.X, s.U, data)
-        A, B = lin(s.X, s.U, data)
+        F, A, B = lin(s.X, s.U, data)
+        gaps = gaps_from_values(problem, x0, s.X, F)
         terms = cost_terms(problem, s.X, s.U, data, lam, penalty)
 
         def try_mu(carry):
@@ -650,4 +676,5 @@ def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
 
 
 __all__ = ["Problem", "ILQRConfig", "ILQRSolution", "ILQRStatus", "solve", "solve_box",
-           "linearize", "rollout", "forward_pass", "cost_terms", "total_cost", "box_qp"]
+           "linearize", "gaps_from_values", "rollout", "forward_pass", "cost_terms",
+           "total_cost", "box_qp"]

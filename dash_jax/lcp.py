@@ -36,6 +36,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from dash_jax import linalg
+
 
 class LCPStatus(enum.IntEnum):
     SOLVED = 0
@@ -119,14 +121,19 @@ def _lemke(M, q, max_pivots):
         cand = c > tol * scale
         safe = jnp.where(cand, c, 1.0)
 
-        def refine(k, cand):
+        def refine(carry):
+            k, cand = carry
             key = jnp.where(k == 0, T[:, rhs], T[:, jnp.maximum(k - 1, 0)])
             ratio = jnp.where(cand, key / safe, jnp.inf)
             best = jnp.min(ratio)
             keep = cand & (ratio <= best + tol * (1.0 + jnp.abs(best)))
-            return jnp.where(jnp.any(keep), keep, cand)
+            return k + 1, jnp.where(jnp.any(keep), keep, cand)
 
-        cand_final = jax.lax.fori_loop(0, n + 1, refine, cand)
+        def tied(carry):  # a single candidate is final: refining keeps it
+            k, cand = carry
+            return (k <= n) & (jnp.sum(cand) > 1)
+
+        _, cand_final = jax.lax.while_loop(tied, refine, (jnp.asarray(0), cand))
         r = jnp.argmax(cand_final)
         return jnp.where(jnp.any(cand), r, -1)
 
@@ -182,7 +189,7 @@ def _polish(M, q, z):
     """Re-solve the active set of z exactly; keep the result only if still feasible."""
     active = z > 0
     K = _active_system(M, active)
-    zp = jnp.linalg.solve(K, jnp.where(active, -q, 0.0))
+    zp = linalg.solve(K, jnp.where(active, -q, 0.0))
     wp = M @ zp + q
     scale = 1.0 + jnp.max(jnp.abs(q))
     slack = 1e3 * jnp.finfo(q.dtype).eps * scale
@@ -273,7 +280,7 @@ def _solve_bwd(config, res, cotangents):
     tiny = jnp.finfo(z.dtype).tiny ** 0.25
     extra = jnp.where(active & (relax > 0), rho / jnp.maximum(z, tiny) ** 2, 0.0)
     K = _active_system(M, active, extra)
-    y = jnp.linalg.solve(K.T, z_bar)
+    y = linalg.solve(K.T, z_bar)
     q_bar = jnp.where(active, -y, 0.0)
     q_bar = jnp.where(jnp.all(jnp.isfinite(q_bar)), q_bar, 0.0)
     M_bar = jnp.outer(q_bar, z)

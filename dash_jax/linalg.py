@@ -1,0 +1,154 @@
+"""Small dense linear algebra (n <= ~16) in plain jnp operations, without LAPACK.
+
+The contact step, the LCP and the solver's backward pass solve many 5x5 to 8x8 systems.
+Through `jnp.linalg` each one is a LAPACK custom call: it cannot be fused with the
+arithmetic around it and, vmapped on the CPU, it runs in XLA's batched LAPACK path,
+where both threads of a 2-thread intra-op pool can wait on each other for ever (the
+"batched-LU deadlock" of the real-time issue). Here the factorizations are unrolled
+over the static size into ordinary element-wise operations, which XLA fuses, batches
+under `vmap` like any arithmetic and runs on any backend.
+
+- `solve(A, b)`: LU with partial pivoting (row exchanges chosen by `argmax`, so a zero
+  diagonal such as the LCP's slack row is fine); a singular A gives inf/NaN, as LAPACK.
+- `spd_solve(A, b)`: Cholesky, for symmetric positive definite A (the mass matrix);
+  `cholesky(A)` alone is NaN where A is not positive definite, which the solver's
+  regularisation loop uses as its test.
+- `inv(A)` = solve(A, I).
+
+`solve` and `spd_solve` have a `custom_jvp`: d x = A^-1 (d b - d A x), applied with
+the same factors, so reverse mode (jacrev through the contact step) transposes two
+triangular solves instead of differentiating the elimination.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def _as_matrix(b):
+    b = jnp.asarray(b)
+    return (b[:, None], True) if b.ndim == 1 else (b, False)
+
+
+def lu_factor(A):
+    """(LU, perm): P A = L U with unit-lower L and upper U packed into LU (n, n), and the
+    row order perm (n,) int (P A = A[perm])."""
+    T = jnp.asarray(A)
+    n = T.shape[0]
+    rows = jnp.arange(n)
+    perm = rows
+    for k in range(n):
+        # pivot: the largest |T[i, k]| among rows i >= k
+        p = jnp.argmax(jnp.where(rows >= k, jnp.abs(T[:, k]), -1.0))
+        swap = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
+        T = T[swap]
+        perm = perm[swap]
+        factors = jnp.where(rows > k, T[:, k] / T[k, k], 0.0)
+        T = T - factors[:, None] * jnp.where(rows[None, :] > k, T[k][None, :], 0.0)
+        T = T.at[:, k].set(jnp.where(rows > k, factors, T[:, k]))
+    return T, perm
+
+
+def lu_solve(lu, perm, b):
+    """x with A x = b from `lu_factor(A)`; b (n,) or (n, m). Linear in b."""
+    B, vector = _as_matrix(b)
+    n = lu.shape[0]
+    B = B[perm]
+    ys = []
+    for i in range(n):  # L y = P b (unit diagonal)
+        yi = B[i]
+        for j in range(i):
+            yi = yi - lu[i, j] * ys[j]
+        ys.append(yi)
+    xs = [None] * n
+    for i in reversed(range(n)):  # U x = y
+        xi = ys[i]
+        for j in range(i + 1, n):
+            xi = xi - lu[i, j] * xs[j]
+        xs[i] = xi / lu[i, i]
+    X = jnp.stack(xs)
+    return X[:, 0] if vector else X
+
+
+@jax.custom_jvp
+def solve(A, b):
+    """x = A^-1 b for a square A (n, n) and b (n,) or (n, m), by `lu_factor`."""
+    lu, perm = lu_factor(A)
+    return lu_solve(lu, perm, b)
+
+
+@solve.defjvp
+def _solve_jvp(primals, tangents):
+    A, b = primals
+    dA, db = tangents
+    lu, perm = lu_factor(A)
+    x = lu_solve(lu, perm, b)
+    return x, lu_solve(lu, perm, db - dA @ x)
+
+
+def inv(A):
+    """A^-1 of a square A (n, n), by `solve`."""
+    return solve(A, jnp.eye(A.shape[0], dtype=A.dtype))
+
+
+def cholesky(A):
+    """Lower L with A = L L^T for a symmetric A (only its lower triangle is read); NaN
+    where A is not positive definite."""
+    A = jnp.asarray(A)
+    n = A.shape[0]
+    cols = []
+    for j in range(n):
+        # column j of L: L[i, j] = (A[i, j] - sum_k<j L[i, k] L[j, k]) / L[j, j]
+        c = A[:, j]
+        for k in range(j):
+            c = c - cols[k] * cols[k][j]
+        d = jnp.sqrt(c[j])  # NaN when c[j] < 0: not positive definite
+        col = jnp.where(jnp.arange(n) > j, c / d, 0.0).at[j].set(d)
+        cols.append(col)
+    return jnp.stack(cols, axis=1)
+
+
+def cho_solve(L, b):
+    """x with L L^T x = b; b (n,) or (n, m). Linear in b."""
+    B, vector = _as_matrix(b)
+    n = L.shape[0]
+    ys = []
+    for i in range(n):
+        yi = B[i]
+        for j in range(i):
+            yi = yi - L[i, j] * ys[j]
+        ys.append(yi / L[i, i])
+    xs = [None] * n
+    for i in reversed(range(n)):
+        xi = ys[i]
+        for j in range(i + 1, n):
+            xi = xi - L[j, i] * xs[j]
+        xs[i] = xi / L[i, i]
+    X = jnp.stack(xs)
+    return X[:, 0] if vector else X
+
+
+@jax.custom_jvp
+def spd_solve(A, b):
+    """x = A^-1 b for a symmetric positive definite A (n, n), by `cholesky` of
+    (A + A^T) / 2: the result, and so its derivative in A, depends on A's symmetric part
+    only (for the symmetric matrices it is meant for, the same as `solve`)."""
+    return cho_solve(cholesky(_symmetric(A)), b)
+
+
+def _symmetric(A):
+    A = jnp.asarray(A)
+    return 0.5 * (A + A.T)
+
+
+@spd_solve.defjvp
+def _spd_solve_jvp(primals, tangents):
+    A, b = primals
+    dA, db = tangents
+    L = cholesky(_symmetric(A))
+    x = cho_solve(L, b)
+    return x, cho_solve(L, db - _symmetric(dA) @ x)
+
+
+__all__ = ["solve", "spd_solve", "inv", "cholesky", "cho_solve", "lu_factor", "lu_solve"]
