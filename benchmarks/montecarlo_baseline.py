@@ -3,6 +3,8 @@
     python benchmarks/montecarlo_baseline.py --trials 200            # LCP plant
     python benchmarks/montecarlo_baseline.py --trials 50 --plant mjx # MJX plant
     python benchmarks/montecarlo_baseline.py --smoke                  # 2 short trials
+    python benchmarks/montecarlo_baseline.py --controller baseline    # the loop before
+                                                                      # issue 13's levers
 
 Runs `montecarlo.run` with the default distributions (`montecarlo.Distributions`) and
 the default controller for each scenario, seeds 0 .. trials - 1, and writes
@@ -26,9 +28,12 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
 
-from dash_jax import montecarlo, plants, sim  # noqa: E402
+from dash_jax import montecarlo, mpc, plants  # noqa: E402
 
 KINDS = {"lcp": plants.LCPPlant, "mjx": plants.MJXPlant}
+# the controller and loop options of each --controller choice
+CONTROLLERS = {"current": ({}, {}),
+               "baseline": ({"compensate_delay": False}, {"rotor_lead": 0.0})}
 
 
 def factor_split(rep):
@@ -48,12 +53,17 @@ def main(argv=None):
     parser.add_argument("--plant", choices=sorted(KINDS), default="lcp")
     parser.add_argument("--scenarios", nargs="+", default=["hop", "fly", "traverse"])
     parser.add_argument("--batch", type=int, default=None)
+    parser.add_argument("--controller", choices=sorted(CONTROLLERS), default="current")
     parser.add_argument("--reports", default=None, help="folder of the per-trial reports")
     args = parser.parse_args(argv)
     trials = 2 if args.smoke else args.trials
-    config = sim.SimConfig(plant_kind=KINDS[args.plant]())
+    mpc_options, loop_options = CONTROLLERS[args.controller]
+    config = montecarlo.loop_config(plant_kind=KINDS[args.plant](), **loop_options)
+    controller = mpc.Controller(mpc.MPCConfig(**mpc_options))
+    label = args.plant + ("" if args.controller == "current" else f"_{args.controller}")
     reports = args.reports or os.path.join(output_dir(args), "montecarlo_reports")
-    out = {"plant": args.plant, "trials": trials, "scenarios": {}}
+    out = {"plant": args.plant, "trials": trials, "controller": args.controller,
+           "mpc_options": mpc_options, "loop_options": loop_options, "scenarios": {}}
     for name in args.scenarios:
         duration = 0.3 if args.smoke else None
 
@@ -61,8 +71,9 @@ def main(argv=None):
             print(f"{name}: {done}/{total} trials, success {rep['success_rate']:.3f}, "
                   f"crashes {rep['crash_rate']:.3f}, {rep['wall_s']:.0f} s", flush=True)
 
-        rep = montecarlo.run(name, trials, 0, duration, config, batch=args.batch,
-                             out_dir=os.path.join(reports, args.plant), progress=progress)
+        rep = montecarlo.run(name, trials, 0, duration, config, controller,
+                             batch=args.batch, out_dir=os.path.join(reports, label),
+                             progress=progress)
         crashes = {}
         for r in rep["results"]:
             if r["crash_reason"]:
@@ -74,7 +85,7 @@ def main(argv=None):
         out["scenarios"][name].update({
             "crash_reasons": crashes, "failed_seeds": [r["seed"] for r in rep["failed"]],
             "success_low_vs_high_third_of_each_factor": factor_split(rep)})
-    write(f"montecarlo_{args.plant}", out, args)
+    write(f"montecarlo_{label}", out, args)
 
 
 if __name__ == "__main__":

@@ -149,6 +149,24 @@ def motor_speed_for_thrust(params: DashParams, thrust):
     return jnp.sqrt(jnp.maximum(thrust, 0.0) / params.thrust_coefficient)
 
 
+def speed_lead(params: DashParams, target, estimate, time_constant, dt):
+    """Rotor-lag compensation of the inner loop: (speed command, new estimate) [rad/s].
+
+    The rotors follow their speed command with a first-order lag; a loop that sends the
+    target speed itself gets the MPC's thrust changes one time constant late (30 ms, a
+    whole MPC tick). This one keeps an estimate of the rotor speed (the same first-order
+    model with the loop's `time_constant` [s], stepped by dt [s]) and sends the command
+    that brings the estimate to `target` in one step, clipped to the speeds of
+    [T_min, T_max]: the rotors then reach the target as fast as their range allows.
+    time_constant 0 sends the target (no lead)."""
+    lo = motor_speed_for_thrust(params, params.thrust_min)
+    hi = motor_speed_for_thrust(params, params.thrust_max)
+    tau = jnp.asarray(time_constant)
+    a = jnp.where(tau > 0, -jnp.expm1(-dt / jnp.maximum(tau, 1e-12)), 1.0)
+    command = jnp.clip(estimate + (target - estimate) / a, lo, hi)
+    return command, estimate + a * (command - estimate)
+
+
 def esc_pwm(params: DashParams, motor_speeds):
     """Affine ESC map, speed [rad/s] -> PWM pulse [us], clipped to [pwm_min, pwm_max]."""
     pwm = params.esc_pwm_offset + params.esc_pwm_gain * motor_speeds

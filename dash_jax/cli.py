@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -236,7 +237,9 @@ def sim_config(args):
                              else args.motor_tau_ms * 1e-3) if args.actuator_dynamics
         else 0.0,
         servo_rate=(sim.SERVO_RATE if args.servo_rate is None else args.servo_rate)
-        if args.actuator_dynamics else float("inf"))
+        if args.actuator_dynamics else float("inf"),
+        rotor_lead=(sim.MOTOR_TIME_CONSTANT if args.actuator_dynamics else 0.0)
+        if args.rotor_lead_ms is None else args.rotor_lead_ms * 1e-3)
 
 
 def _add_sim_options(p, default_duration):
@@ -262,6 +265,10 @@ def _add_sim_options(p, default_duration):
                         "--motor-tau-ms / --servo-rate)")
     p.add_argument("--motor-tau-ms", type=float, default=None,
                    help="rotor speed time constant [ms] (with --actuator-dynamics)")
+    p.add_argument("--rotor-lead-ms", type=float, default=None,
+                   help="the inner loop's rotor time constant for its rotor-lag "
+                        "compensation [ms] (0: off; default: the documented rotor time "
+                        "constant with --actuator-dynamics and in montecarlo, else off)")
     p.add_argument("--servo-rate", type=float, default=None,
                    help="vane servo rate limit [rad/s] (with --actuator-dynamics)")
     p.add_argument("--plant-mass-scale", type=float, default=1.0,
@@ -292,6 +299,18 @@ def _add_sim_options(p, default_duration):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _montecarlo_config(args):
+    """The loop of `montecarlo` and its replays: the command line's, with the harness's
+    rotor-lag compensation (`montecarlo.loop_config`) unless --rotor-lead-ms is given,
+    since the trials' rotors always lag."""
+    from dash_jax import montecarlo
+
+    config = sim_config(args)
+    if args.rotor_lead_ms is None:
+        config = dataclasses.replace(config, rotor_lead=montecarlo.loop_config().rotor_lead)
+    return config
+
+
 def _montecarlo(args) -> int:
     import json
 
@@ -305,7 +324,7 @@ def _montecarlo(args) -> int:
         return _replay(args, out)
     overrides = {} if args.iterations is None else {"iterations": args.iterations}
     controller = mpc.Controller(mpc.MPCConfig(**overrides))
-    config = sim_config(args)
+    config = _montecarlo_config(args)
     dist = (montecarlo.Distributions.nominal() if args.nominal
             else montecarlo.Distributions())
     print(f"montecarlo {args.scenario}: {args.trials} trials, seeds {args.seed} .. "
@@ -363,7 +382,7 @@ def _replay(args, out) -> int:
     print(f"replay {args.scenario} seed {args.replay}: {json.dumps(trial.factors)}")
     overrides = {} if args.iterations is None else {"iterations": args.iterations}
     controller = mpc.Controller(mpc.MPCConfig(**overrides))
-    config = sim_config(args)
+    config = _montecarlo_config(args)
     result = sim.simulate(controller, sc.task, pl, x0, duration, config, seed=args.replay,
                           progress=_progress(args.scenario, args.quiet, config.plant_dt),
                           conditions=cond)

@@ -90,6 +90,15 @@ STRIP_REACH = float(np.sqrt(scenarios.STRIP_RADIUS**2 - scenarios.STRIP_DEPTH**2
 HOPS_AFTER_TIME = 3.0  # [s] after the strip: time for TRAVERSE_HOPS hops (0.6 s each)
 
 
+def loop_config(**overrides) -> sim.SimConfig:
+    """The `sim.SimConfig` of the harness's real loop: the robot's software as it would
+    run there, with the inner loop's rotor-lag compensation on (`rotor_lead` =
+    `sim.MOTOR_TIME_CONSTANT`, the documented rotor time constant; the trials draw the
+    plant's own). `overrides` replace fields (plant_kind, rotor_lead=0 for the loop
+    without it)."""
+    return sim.SimConfig(**{"rotor_lead": sim.MOTOR_TIME_CONSTANT, **overrides})
+
+
 def traverse_duration(dist: Distributions) -> float:
     """[s] of a traverse trial: the longest lead, the longest strip and its keep-out
     crossed at the slowest speed, then `HOPS_AFTER_TIME`."""
@@ -242,13 +251,13 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     batch: trials per compiled batch (default: 4 per device on a CPU, see the module
     docstring, 256 per device otherwise); out_dir: the JSON report is rewritten there
     after every batch (partial results); progress(done, total): called after every
-    batch. Returns the report (`report`)."""
+    batch. config: default `loop_config()`. Returns the report (`report`)."""
     if name not in scenarios.SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     controller = controller or mpc.Controller(mpc.MPCConfig())
-    config = config or sim.SimConfig()
+    config = config or loop_config()
     dist = dist or Distributions()
     duration = duration or default_duration(name, dist)
     ticks = int(round(duration / controller.config.dt))

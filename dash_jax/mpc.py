@@ -28,6 +28,13 @@ Choices the paper leaves open, made here:
   control ticks. The shifted controls are rolled out from the measured state (single
   shooting: the first iterate has no defects); the previous *state* trajectory is not
   passed to FDDP as `X_init`, so FDDP's gap closing acts only within a solve.
+- Delay compensation: the state a tick receives is `t - state_time` old, and the
+  command it computes acts only `MPCConfig.actuation_latency` after the tick. Both are
+  known up to the latency estimate, and so are the commands that act in between (the
+  last two sent, kept in `ControllerState.sent`): `predict` rolls the model forward
+  over that window with them, and the plan starts from the predicted state at
+  t + latency, with the reference taken at that time too. Without it the plan starts
+  from where the robot was and its first control acts where the robot is no longer.
 - The task (weights, reference, obstacles, terrain, parameters) is `task.Task`.
 - References are piecewise-linear position paths (`task.Reference`): position hold is one
   waypoint, a velocity command two; the reference velocity is the path's slope and the
@@ -40,8 +47,8 @@ Choices the paper leaves open, made here:
   is left) or an upright gentle-descent command, and reports the reason in
   `ControlInfo.status`.
 
-`Controller.step` runs five stages, each a method: `check_inputs`, `govern_reference`,
-`solve`, `choose_plan` (solution or fallback) and `status`.
+`Controller.step` runs six stages, each a method: `check_inputs`, `predict`,
+`govern_reference`, `solve`, `choose_plan` (solution or fallback) and `status`.
 """
 
 from __future__ import annotations
@@ -98,7 +105,13 @@ class MPCConfig:
     violation_tolerance [m]: violation of the true radius by the plan reported as
     INFEASIBLE; max_reference_distance [m]: the reference governor; max_state_age [s];
     fallback_descent [m/s^2]: downward acceleration of the fallback command;
-    mu_init: the solver's initial Levenberg-Marquardt regularisation.
+    mu_init: the solver's initial Levenberg-Marquardt regularisation;
+    compensate_delay: predict the measured state forward to when the command acts
+    (`Controller.predict`); actuation_latency [s]: the controller's estimate of the time
+    from its tick to the command acting (compute, link, ESC); the default 7.5 ms is the
+    middle of the 0 to 15 ms the Monte Carlo harness draws; warm_start_states: start
+    FDDP from the last plan's states shifted by one knot (`X_init`, with the defect at
+    the measured state) instead of a rollout of the shifted controls.
     """
 
     horizon: int = 20
@@ -114,6 +127,9 @@ class MPCConfig:
     max_state_age: float = 0.1
     fallback_descent: float = 1.0
     mu_init: float = 1e-4
+    compensate_delay: bool = True
+    actuation_latency: float = 0.0075
+    warm_start_states: bool = False
 
     def __post_init__(self):
         def need(ok, name, rule):
@@ -130,11 +146,13 @@ class MPCConfig:
             need(isinstance(value, (int, float)) and np.isfinite(value) and value > 0, name,
                  "a finite positive number")
         for name in ("tolerance", "keep_out_margin", "violation_tolerance",
-                     "fallback_descent"):
+                     "fallback_descent", "actuation_latency"):
             value = getattr(self, name)
             need(isinstance(value, (int, float)) and np.isfinite(value) and value >= 0, name,
                  "a finite number >= 0")
         need(isinstance(self.contact, contact.ContactConfig), "contact", "a ContactConfig")
+        need(self.actuation_latency <= self.dt, "actuation_latency",
+             f"at most one tick (dt = {self.dt})")
         # the line search's own rules live in ILQRConfig, which names the field
         self.ilqr_config()
 
@@ -216,13 +234,15 @@ class Command(NamedTuple):
 
 class ControllerState(NamedTuple):
     """Carried between ticks. U [N, 5] and X [N+1, 15]: the last plan; multipliers
-    [N, nc]; age: ticks since the last good solve; t: time of the last tick [s]."""
+    [N, nc]; age: ticks since the last good solve; t: time of the last tick [s];
+    sent [2, 5]: the controls of the last two commands, newest first (`predict`)."""
 
     U: jnp.ndarray
     X: jnp.ndarray
     multipliers: jnp.ndarray
     age: jnp.ndarray
     t: jnp.ndarray
+    sent: jnp.ndarray
 
 
 class ControlInfo(NamedTuple):
@@ -326,7 +346,7 @@ class Controller:
         X = ilqr.rollout(self.problem, x_safe, U, self.problem_data(task, t, dtype))
         nc = len(task_lib.KEEP_OUT_FRAMES) * task.obstacles.radius.shape[0]
         return ControllerState(U, X, jnp.zeros((N, nc), dtype), jnp.asarray(0),
-                               jnp.asarray(t, dtype))
+                               jnp.asarray(t, dtype), jnp.tile(U[0], (2, 1)))
 
     def problem_data(self, task: Task, t, dtype=float) -> ProblemData:
         """The solver's data at time t [s]: the task and its reference at the knots."""
@@ -343,8 +363,38 @@ class Controller:
                            task_lib.model_finite(task), x)
         return check._replace(x=jnp.where(check.usable, x, cs.X[1]))
 
+    def predict(self, task: Task, check: InputCheck, t, state_time, cs: ControllerState):
+        """Stage 2: the state when this tick's command will act, t + actuation_latency,
+        from the state measured at `state_time`: the model (`contact.actuated_step`) under
+        the commands already sent. The newest (sent at cs.t) acts from cs.t + latency, the
+        one before it until then; the span before the switch is taken in two steps, the
+        one after (at most one tick) in one. Returns (x, time the plan starts). The
+        measured state itself where compensation is off, the input is unusable (x is then
+        the last plan's prediction) or a step is not finite."""
+        cfg = self.config
+        x = check.x
+        latency = jnp.asarray(cfg.actuation_latency, x.dtype)
+        if not cfg.compensate_delay:
+            return x, jnp.asarray(t, x.dtype)
+        t_end = t + latency
+        switch = cs.t + latency
+        older = jnp.clip(jnp.minimum(switch, t_end) - state_time, 0.0, None)
+        newer = jnp.clip(t_end - jnp.maximum(state_time, switch), 0.0, None)
+
+        def advance(x, u, dt):
+            x_next, info = contact.actuated_step(task.params, x, u, jnp.maximum(dt, 1e-9),
+                                                 task.terrain, cfg.contact)
+            ok = (dt > 1e-6) & (info.status == contact.StepStatus.OK)
+            return jnp.where(ok, x_next, x)
+
+        y = advance(x, cs.sent[1], 0.5 * older)
+        y = advance(y, cs.sent[1], 0.5 * older)
+        y = advance(y, cs.sent[0], newer)
+        use = check.usable & state.is_valid(y)
+        return jnp.where(use, y, x), jnp.where(use, t_end, jnp.asarray(t, x.dtype))
+
     def govern_reference(self, task: Task, x, t):
-        """Stage 2: the reference governor. Returns (solver data, limited): the reference
+        """Stage 3: the reference governor. Returns (solver data, limited): the reference
         path moved to within `max_reference_distance` of the robot and the energy target
         to within the energy of lifting it that far; limited says whether either moved.
         Non-finite task data is replaced by zeros (`check_inputs` has flagged it)."""
@@ -366,16 +416,18 @@ class Controller:
         return _sanitized(ProblemData(task, X_ref)), limited
 
     def solve(self, x, data: ProblemData, cs: ControllerState) -> ilqr.ILQRSolution:
-        """Stage 3: box-constrained FDDP from x, warm-started with the previous controls
+        """Stage 4: box-constrained FDDP from x, warm-started with the previous controls
         and multipliers shifted by one knot."""
         lower, upper = actuation.control_bounds(data.task.params, x.dtype)
         U0 = jnp.clip(_shift(cs.U), lower, upper)
+        X0 = _shift(cs.X) if self.config.warm_start_states else None
         return ilqr.solve_box(self.problem, x, U0, lower, upper, data,
-                              self.config.ilqr_config(), multipliers=_shift(cs.multipliers))
+                              self.config.ilqr_config(), X_init=X0,
+                              multipliers=_shift(cs.multipliers))
 
     def choose_plan(self, sol: ilqr.ILQRSolution, usable, params: DashParams,
                     cs: ControllerState) -> Plan:
-        """Stage 4: the solution if the inputs were usable and it is finite; otherwise the
+        """Stage 5: the solution if the inputs were usable and it is finite; otherwise the
         previous plan shifted by one knot, or the gentle descent once that is used up."""
         solved = usable & (sol.status != ilqr.ILQRStatus.NONFINITE) & jnp.all(
             jnp.isfinite(sol.U)) & jnp.all(jnp.isfinite(sol.X))
@@ -387,7 +439,7 @@ class Controller:
                     jnp.where(solved, sol.multipliers, _shift(cs.multipliers)), solved)
 
     def status(self, check: InputCheck, plan: Plan, violation, limited):
-        """Stage 5: the ControlStatus of the tick (the first reason that applies)."""
+        """Stage 6: the ControlStatus of the tick (the first reason that applies)."""
         return jnp.select(
             [~check.state_ok, ~check.fresh, ~check.reference_ok, ~check.obstacles_ok,
              ~check.model_ok, ~plan.solved, violation > self.config.violation_tolerance,
@@ -405,14 +457,16 @@ class Controller:
         x = jnp.asarray(x)
         state_time = t if state_time is None else state_time
         check = self.check_inputs(task, x, t, state_time, cs)
-        data, limited = self.govern_reference(task, check.x, t)
-        sol = self.solve(check.x, data, cs)
+        x_plan, t_plan = self.predict(task, check, t, state_time, cs)
+        data, limited = self.govern_reference(task, x_plan, t_plan)
+        sol = self.solve(x_plan, data, cs)
         plan = self.choose_plan(sol, check.usable, task.params, cs)
         violation = jnp.maximum(sol.max_violation - self.config.keep_out_margin, 0.0)
         status = self.status(check, plan, violation, limited)
         new_state = ControllerState(plan.U, plan.X, plan.multipliers,
                                     jnp.where(plan.solved, 0, cs.age + 1),
-                                    jnp.asarray(t, x.dtype))
+                                    jnp.asarray(t, x.dtype),
+                                    jnp.stack([plan.U[0], cs.sent[0]]))
         params = task.params
         phi = jax.vmap(lambda xk: signed_distance(
             data.task.terrain, dynamics.foot_position(params, state.split(xk)[0]))[0])(plan.X)

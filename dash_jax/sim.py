@@ -81,7 +81,10 @@ class SimConfig:
     plant_dt [s] (must divide the MPC dt); inner_loop: attitude loop on (True) or the
     MPC's vanes applied directly; gains of that loop; plant_kind: `plants.LCPPlant()`,
     `plants.MJXPlant()` or `plants.MuJoCoPlant()`; max_state_delay [s]: the longest
-    state delay a run may ask for (the length of the state history).
+    state delay a run may ask for (the length of the state history); rotor_lead [s]:
+    the inner loop's estimate of the rotor time constant for its rotor-lag compensation
+    (`actuation.speed_lead`; 0, the default of the ideal loop: none, the target speed is
+    sent; `REAL_LOOP` sets `MOTOR_TIME_CONSTANT`).
 
     Defaults of `conditions()` (the ideal loop; `MOTOR_TIME_CONSTANT` and `SERVO_RATE`
     are the documented values of a real one): actuation_latency 0 s, state_delay 0 s,
@@ -93,6 +96,7 @@ class SimConfig:
     gains: attitude.AttitudeGains = attitude.AttitudeGains()
     plant_kind: object = plants.LCPPlant()
     max_state_delay: float = 0.05
+    rotor_lead: float = 0.0
     actuation_latency: float = 0.0
     state_delay: float = 0.0
     noise: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
@@ -102,6 +106,9 @@ class SimConfig:
     def __post_init__(self):
         if not (np.isfinite(self.plant_dt) and self.plant_dt > 0):
             raise ValueError(f"SimConfig.plant_dt must be positive, got {self.plant_dt!r}")
+        if not (np.isfinite(self.rotor_lead) and self.rotor_lead >= 0):
+            raise ValueError(f"SimConfig.rotor_lead must be a finite time constant >= 0 s, "
+                             f"got {self.rotor_lead!r}")
         if not self.max_state_delay >= 0:
             raise ValueError(f"SimConfig.max_state_delay must be >= 0, got "
                              f"{self.max_state_delay!r}")
@@ -157,10 +164,12 @@ def check_conditions(cond: Conditions, config: SimConfig, mpc_dt: float | None =
 
 class Actuators(NamedTuple):
     """What the actuators are doing: motor_speed [rad/s] (equal speeds) and vanes (4,)
-    [rad] (servo positions)."""
+    [rad] (servo positions); speed_estimate [rad/s]: the inner loop's model of the
+    rotor speed (`actuation.speed_lead`)."""
 
     motor_speed: jnp.ndarray
     vanes: jnp.ndarray
+    speed_estimate: jnp.ndarray
 
 
 class Carry(NamedTuple):
@@ -220,19 +229,25 @@ def actuate(task: task_lib.Task, pl: Plant, cond: Conditions, act: Actuators,
     (u applied (5,) = [T_p produced by the plant's rotors, vanes], new Actuators)."""
     ctrl = task.params
     dt = config.plant_dt
+    speed_target = actuation.motor_command(ctrl, cmd.thrust).motor_speeds[0]
+    speed_cmd, estimate = actuation.speed_lead(ctrl, speed_target, act.speed_estimate,
+                                               config.rotor_lead, dt)
+    # the vanes' moment scales with the thrust the rotors make now: with the rotor model
+    # on, allocate with its estimate rather than the commanded thrust
+    thrust_now = (actuation.propeller_thrust(ctrl, jnp.stack([estimate, estimate]))
+                  if config.rotor_lead > 0 else cmd.thrust)
     if config.inner_loop:
         ff = actuation.thrust_wrench(ctrl, cmd.thrust, cmd.vane_angles).moment
-        target = attitude.vane_angles(ctrl, cmd.thrust, state.quaternion(x_imu),
+        target = attitude.vane_angles(ctrl, thrust_now, state.quaternion(x_imu),
                                       state.body_rate(x_imu), cmd.orientation,
                                       cmd.angular_velocity, config.gains, feedforward=ff)
     else:
         target = cmd.vane_angles
-    speed_cmd = actuation.motor_command(ctrl, cmd.thrust).motor_speeds[0]
     speed = _first_order(act.motor_speed, speed_cmd, cond.motor_time_constant, dt)
     step = jnp.clip(target - act.vanes, -cond.servo_rate * dt, cond.servo_rate * dt)
     vanes = act.vanes + step
     thrust = actuation.propeller_thrust(pl.params, jnp.stack([speed, speed]))
-    return jnp.concatenate([thrust[None], vanes]), Actuators(speed, vanes)
+    return jnp.concatenate([thrust[None], vanes]), Actuators(speed, vanes, estimate)
 
 
 def _delayed(history, cond: Conditions, config: SimConfig):
@@ -354,7 +369,8 @@ def initial_carry(controller: mpc.Controller, config: SimConfig, task: task_lib.
     x0 = jnp.asarray(x0)
     cstate = controller.init(task, x0)
     command = controller.command(task.params, cstate.X, cstate.U)
-    act = Actuators(command.motor_speeds[0], command.vane_angles)
+    act = Actuators(command.motor_speeds[0], command.vane_angles,
+                    command.motor_speeds[0])
     history = jnp.tile(x0[None], (config.delay_steps() + 1, 1))
     key = seed if not isinstance(seed, int) else jax.random.PRNGKey(seed)
     return Carry(config.plant_kind.init(pl, x0), history, act, cstate, command, key)

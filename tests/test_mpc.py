@@ -250,3 +250,47 @@ def test_one_compiled_controller_serves_every_scenario(params, controller):
     assert compiled._cache_size() == 1
     assert contacts["hop"].any() and contacts["traverse"].any()
     assert not contacts["fly"].any()
+
+
+def test_delay_compensation_predicts_with_the_sent_commands(params, controller):
+    """`predict` takes a 37.5 ms old state (state age 30 ms plus the latency estimate) to
+    when the command acts, with the command sent before the last one until the last one
+    starts acting and the last one after: close to a fine integration of the same
+    piecewise-constant commands, far closer than the measured state itself. Off, or on an
+    unusable state, it returns the state unchanged."""
+    from dash_jax import contact
+
+    task = _hover_task(params)
+    x = state.make_state((0.0, 0.0, 1.5), quat.from_axis_angle(jnp.array([1.0, 0, 0]), 0.1),
+                         0.0, (0.3, -0.2, 0.5), (0.5, 0.2, 0.0), 0.0)
+    hover = float(params.total_mass * params.gravity)
+    u_old = jnp.array([hover + 5.0, 0.1, 0.0, -0.1, 0.0])
+    u_new = jnp.array([hover - 5.0, 0.0, 0.1, 0.0, -0.1])
+    cs = controller.init(task, x)._replace(t=jnp.asarray(0.0), sent=jnp.stack([u_new, u_old]))
+    t, state_time = 0.03, 0.0
+    latency = controller.config.actuation_latency
+    check = controller.check_inputs(task, x, t, state_time, cs)
+    y, t_plan = controller.predict(task, check, t, state_time, cs)
+    assert float(t_plan) == pytest.approx(t + latency)
+
+    fine = jax.jit(lambda x, u, dt: contact.actuated_step(
+        params, x, u, dt, task.terrain, controller.config.contact)[0])
+    ref = x
+    for u, span, n in ((u_old, latency, 15), (u_new, t + latency - latency, 60)):
+        for _ in range(n):
+            ref = fine(ref, u, span / n)
+    # the rigid body's error (the leg, held at its stop by the spring, is not compared)
+    body = state.tangent(position=1.0, rotation=1.0, velocity=1.0, body_rate=1.0)
+    err_pred = float(jnp.linalg.norm(body * state.difference(y, ref)))
+    err_none = float(jnp.linalg.norm(body * state.difference(x, ref)))
+    assert err_pred < 0.2 * err_none, (err_pred, err_none)
+    assert float(jnp.linalg.norm(state.position(y) - state.position(ref))) < 2e-3
+
+    off = mpc.Controller(dataclasses.replace(controller.config, compensate_delay=False))
+    y_off, t_off = off.predict(task, check, t, state_time, cs)
+    np.testing.assert_array_equal(y_off, x)
+    assert float(t_off) == t
+    bad = controller.check_inputs(task, x.at[0].set(jnp.nan), t, state_time, cs)
+    y_bad, t_bad = controller.predict(task, bad, t, state_time, cs)
+    np.testing.assert_array_equal(y_bad, cs.X[1])
+    assert float(t_bad) == t

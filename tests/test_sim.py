@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dash_jax import metrics, mpc, plants, quat, scenarios, sim, state
+from dash_jax import actuation, metrics, mpc, plants, quat, scenarios, sim, state
 from dash_jax import task as task_lib
 
 
@@ -194,7 +194,7 @@ def test_actuators_lag_and_slew_with_the_plants_coefficients(params):
     weight = float(params.total_mass * params.gravity)
     cmd = mpc.Command(jnp.asarray(weight), jnp.full(4, 0.2), jnp.zeros(2), jnp.zeros(2),
                       jnp.array([1.0, 0, 0, 0]), jnp.zeros(3))
-    act = sim.Actuators(jnp.asarray(0.0), jnp.zeros(4))
+    act = sim.Actuators(jnp.asarray(0.0), jnp.zeros(4), jnp.asarray(0.0))
     target = float(np.sqrt(weight / params.thrust_coefficient))
     speeds, vanes = [], []
     for _ in range(12):
@@ -207,6 +207,42 @@ def test_actuators_lag_and_slew_with_the_plants_coefficients(params):
                                         * speeds[-1] ** 2, rel=1e-12)
     np.testing.assert_allclose(np.stack(vanes)[:3, 0], [0.05, 0.1, 0.15], atol=1e-12)
     np.testing.assert_allclose(vanes[-1], 0.2, atol=1e-12)
+
+
+def test_rotor_lead_reaches_the_target_speed_sooner_and_stays_in_range(params):
+    """With the inner loop's rotor model equal to the plant's lag, the rotors reach the
+    commanded speed as fast as their range allows (saturated command, then the target
+    exactly), never beyond the speeds of [T_min, T_max]; without it (rotor_lead 0) they
+    take the first-order lag's time. A model 30 % off still settles on the target."""
+    sc = scenarios.hover(params)
+    task, pl = sc.task, sc.plant
+    weight = float(params.total_mass * params.gravity)
+    target = float(np.sqrt(weight / params.thrust_coefficient))
+    top = float(actuation.motor_speed_for_thrust(params, params.thrust_max))
+    start = float(actuation.motor_speed_for_thrust(params, params.thrust_min))
+    cmd = mpc.Command(jnp.asarray(weight), jnp.zeros(4), jnp.zeros(2), jnp.zeros(2),
+                      jnp.array([1.0, 0, 0, 0]), jnp.zeros(3))
+
+    def speeds(lead, plant_tau, steps=40):
+        config = sim.SimConfig(inner_loop=False, rotor_lead=lead)
+        cond = sim.Conditions(np.asarray(0.0), np.asarray(0.0), np.zeros(5),
+                              np.asarray(plant_tau), np.asarray(np.inf))
+        act = sim.Actuators(jnp.asarray(start), jnp.zeros(4), jnp.asarray(start))
+        out = []
+        for _ in range(steps):
+            _, act = sim.actuate(task, pl, cond, act, cmd, state.make_state(), config)
+            out.append(float(act.motor_speed))
+        return np.array(out)
+
+    plain, led = speeds(0.0, 0.03), speeds(0.03, 0.03)
+    assert np.all(led <= top + 1e-9) and np.all(led >= start - 1e-9)
+    reach = 0.98 * (target - start) + start
+    assert np.argmax(led >= reach) < 0.5 * np.argmax(plain >= reach)
+    np.testing.assert_allclose(led[-5:], target, rtol=1e-9)
+    off = speeds(0.03 * 0.7, 0.03, steps=120)
+    np.testing.assert_allclose(off[-1], target, rtol=1e-3)
+    with pytest.raises(ValueError, match="rotor_lead"):
+        sim.SimConfig(rotor_lead=-0.01)
 
 
 def test_a_tipped_over_run_fails_its_checks(params, loop):
