@@ -14,7 +14,8 @@ the measured state, as `Controller.solve` and `ilqr.solve_box` do), times:
   this iterate (those of a one-iteration solve from it). Each trial rolls out the LCP
   model along a perturbation of the current plan, so it meets the plan's contacts;
 - line_search_merit: the augmented cost of those trials (what the acceptance test uses);
-- linearize: the vmapped Jacobians (jacrev through the LCP's custom_vjp);
+- linearize: the step values and their vmapped Jacobians (one vjp through the LCP's
+  custom_vjp per knot, its pullback vmapped over the tangent rows);
 - cost_terms: the cost derivatives (`ilqr.cost_terms`);
 - tick: a whole `Controller.step`.
 

@@ -97,8 +97,7 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
     scenario = scenarios.SCENARIOS[name](params, **scenario_kwargs(args, name, duration))
     pushes = [(p[0], p[1:]) for p in (args.push or [])]
     plant = plants.plant(plant_params(args, params), scenario.plant.terrain, pushes)
-    overrides = {} if args.iterations is None else {"iterations": args.iterations}
-    controller = mpc.Controller(mpc.MPCConfig(**overrides))
+    controller = mpc.Controller(mpc_config(args))
     config = sim_config(args)
     if tick_fn is None:
         tick_fn = (jax.jit(sim.make_tick(controller, config)) if config.plant_kind.jittable
@@ -222,6 +221,19 @@ def plant_params(args, params):
     return dataclasses.replace(params, **changed).validate() if changed else params
 
 
+def mpc_config(args):
+    """`mpc.MPCConfig` from the command line's controller options (MPCConfig's defaults
+    where an option is not given)."""
+    from dash_jax import mpc
+
+    overrides = {} if args.iterations is None else {"iterations": args.iterations}
+    if args.no_delay_compensation:
+        overrides["compensate_delay"] = False
+    if args.latency_estimate_ms is not None:
+        overrides["actuation_latency"] = args.latency_estimate_ms * 1e-3
+    return mpc.MPCConfig(**overrides)
+
+
 def sim_config(args):
     """`sim.SimConfig` from the command line's loop options."""
     from dash_jax import plants, sim
@@ -249,6 +261,12 @@ def _add_sim_options(p, default_duration):
     p.add_argument("--plant-dt", type=float, default=0.005, help="plant step [s]")
     p.add_argument("--iterations", type=int, default=None,
                    help="iLQR iterations per tick (default: MPCConfig's)")
+    p.add_argument("--no-delay-compensation", action="store_true",
+                   help="plan from the measured state as it is (no prediction over the "
+                        "state's age and the latency)")
+    p.add_argument("--latency-estimate-ms", type=float, default=None,
+                   help="the controller's estimate of the actuation latency [ms] "
+                        "(default: MPCConfig.actuation_latency)")
     p.add_argument("--direct-vanes", action="store_true",
                    help="apply the MPC's vane angles (no attitude loop)")
     p.add_argument("--plant", choices=("lcp", "mujoco", "mjx"), default="lcp",
@@ -322,8 +340,7 @@ def _montecarlo(args) -> int:
     out = os.path.join(args.out, "montecarlo")
     if args.replay is not None:
         return _replay(args, out)
-    overrides = {} if args.iterations is None else {"iterations": args.iterations}
-    controller = mpc.Controller(mpc.MPCConfig(**overrides))
+    controller = mpc.Controller(mpc_config(args))
     config = _montecarlo_config(args)
     dist = (montecarlo.Distributions.nominal() if args.nominal
             else montecarlo.Distributions())
@@ -380,8 +397,7 @@ def _replay(args, out) -> int:
     sc, pl, cond, x0 = montecarlo.build(trial, args.scenario, duration,
                                         DashParams.default())
     print(f"replay {args.scenario} seed {args.replay}: {json.dumps(trial.factors)}")
-    overrides = {} if args.iterations is None else {"iterations": args.iterations}
-    controller = mpc.Controller(mpc.MPCConfig(**overrides))
+    controller = mpc.Controller(mpc_config(args))
     config = _montecarlo_config(args)
     result = sim.simulate(controller, sc.task, pl, x0, duration, config, seed=args.replay,
                           progress=_progress(args.scenario, args.quiet, config.plant_dt),

@@ -5,10 +5,11 @@
 
 Algorithm (one jittable function, vmappable over x0, the problem `data` and U):
 
-* Linearisation of all knots at once: `vmap` of `jax.jacrev` of the dynamics in the
-  tangent space (reverse mode, so dynamics with a `custom_vjp` such as the LCP work),
-  costs by autodiff (gradient and exact Hessian; the dynamics' second derivatives are
-  dropped: Gauss-Newton / iLQR).
+* Linearisation of all knots at once: `vmap` of one `jax.vjp` of the dynamics per knot,
+  its pullback vmapped over the tangent rows (reverse mode, so dynamics with a
+  `custom_vjp` such as the LCP work); its values are the defects' f(X_k, U_k), so no
+  step is evaluated twice. Costs by autodiff (gradient and exact Hessian; the
+  dynamics' second derivatives are dropped: Gauss-Newton / iLQR).
 * Riccati backward pass with Levenberg-Marquardt regularisation mu on Quu, raised when
   a Quu is not positive definite and lowered after successful steps.
 * Control bounds by a projected-Newton box QP at each knot (Tassa et al. 2014, as

@@ -109,9 +109,7 @@ class MPCConfig:
     compensate_delay: predict the measured state forward to when the command acts
     (`Controller.predict`); actuation_latency [s]: the controller's estimate of the time
     from its tick to the command acting (compute, link, ESC); the default 7.5 ms is the
-    middle of the 0 to 15 ms the Monte Carlo harness draws; warm_start_states: start
-    FDDP from the last plan's states shifted by one knot (`X_init`, with the defect at
-    the measured state) instead of a rollout of the shifted controls.
+    middle of the 0 to 15 ms the Monte Carlo harness draws.
     """
 
     horizon: int = 20
@@ -129,7 +127,6 @@ class MPCConfig:
     mu_init: float = 1e-4
     compensate_delay: bool = True
     actuation_latency: float = 0.0075
-    warm_start_states: bool = False
 
     def __post_init__(self):
         def need(ok, name, rule):
@@ -420,10 +417,8 @@ class Controller:
         and multipliers shifted by one knot."""
         lower, upper = actuation.control_bounds(data.task.params, x.dtype)
         U0 = jnp.clip(_shift(cs.U), lower, upper)
-        X0 = _shift(cs.X) if self.config.warm_start_states else None
         return ilqr.solve_box(self.problem, x, U0, lower, upper, data,
-                              self.config.ilqr_config(), X_init=X0,
-                              multipliers=_shift(cs.multipliers))
+                              self.config.ilqr_config(), multipliers=_shift(cs.multipliers))
 
     def choose_plan(self, sol: ilqr.ILQRSolution, usable, params: DashParams,
                     cs: ControllerState) -> Plan:

@@ -110,7 +110,7 @@ def test_validation_errors(params, controller):
     ("tolerance", -1.0), ("line_search", ()), ("contact", None), ("al_penalty", 0.0),
     ("keep_out_margin", -0.1), ("violation_tolerance", float("inf")),
     ("max_reference_distance", 0.0), ("max_state_age", -1.0), ("fallback_descent", -1.0),
-    ("mu_init", 0.0)])
+    ("mu_init", 0.0), ("actuation_latency", -0.001), ("actuation_latency", 0.05)])
 def test_config_rejects_every_bad_field(field, value):
     with pytest.raises(ValueError, match=field):
         mpc.MPCConfig(**{field: value})
