@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
 
-from dash_jax import montecarlo, mpc, plants  # noqa: E402
+from dash_jax import montecarlo, plants  # noqa: E402
 
 KINDS = {"lcp": plants.LCPPlant, "mjx": plants.MJXPlant}
 # the controller and loop options of each --controller choice
@@ -59,7 +59,7 @@ def main(argv=None):
     trials = 2 if args.smoke else args.trials
     mpc_options, loop_options = CONTROLLERS[args.controller]
     config = montecarlo.loop_config(plant_kind=KINDS[args.plant](), **loop_options)
-    controller = mpc.Controller(mpc.MPCConfig(**mpc_options))
+    controller = montecarlo.harness_controller(**mpc_options)
     label = args.plant + ("" if args.controller == "current" else f"_{args.controller}")
     reports = args.reports or os.path.join(output_dir(args), "montecarlo_reports")
     out = {"plant": args.plant, "trials": trials, "controller": args.controller,

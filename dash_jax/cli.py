@@ -329,21 +329,34 @@ def _montecarlo_config(args):
     return config
 
 
+def _montecarlo_controller(args, dist):
+    """The controller of `montecarlo` and its replays: the command line's options, with
+    the harness's latency estimate (`montecarlo.harness_controller`) unless
+    --latency-estimate-ms is given."""
+    from dash_jax import montecarlo, mpc
+
+    config = mpc_config(args)
+    if args.latency_estimate_ms is None:
+        config = dataclasses.replace(config, actuation_latency=montecarlo.harness_controller(
+            dist).config.actuation_latency)
+    return mpc.Controller(config)
+
+
 def _montecarlo(args) -> int:
     import json
 
     _setup(args)
     import jax
 
-    from dash_jax import montecarlo, mpc, plots
+    from dash_jax import montecarlo, plots
 
     out = os.path.join(args.out, "montecarlo")
     if args.replay is not None:
         return _replay(args, out)
-    controller = mpc.Controller(mpc_config(args))
     config = _montecarlo_config(args)
     dist = (montecarlo.Distributions.nominal() if args.nominal
             else montecarlo.Distributions())
+    controller = _montecarlo_controller(args, dist)
     print(f"montecarlo {args.scenario}: {args.trials} trials, seeds {args.seed} .. "
           f"{args.seed + args.trials - 1}, plant {args.plant}, devices "
           f"{jax.local_devices()}")
@@ -388,7 +401,7 @@ def _replay(args, out) -> int:
     """Rerun one Monte Carlo trial by its seed, with the scenario's summary and plots."""
     import json
 
-    from dash_jax import DashParams, montecarlo, mpc, plots, scenarios, sim
+    from dash_jax import DashParams, montecarlo, plots, scenarios, sim
 
     dist = (montecarlo.Distributions.nominal() if args.nominal
             else montecarlo.Distributions())
@@ -397,7 +410,7 @@ def _replay(args, out) -> int:
     sc, pl, cond, x0 = montecarlo.build(trial, args.scenario, duration,
                                         DashParams.default())
     print(f"replay {args.scenario} seed {args.replay}: {json.dumps(trial.factors)}")
-    controller = mpc.Controller(mpc_config(args))
+    controller = _montecarlo_controller(args, dist)
     config = _montecarlo_config(args)
     result = sim.simulate(controller, sc.task, pl, x0, duration, config, seed=args.replay,
                           progress=_progress(args.scenario, args.quiet, config.plant_dt),

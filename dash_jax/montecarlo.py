@@ -99,6 +99,16 @@ def loop_config(**overrides) -> sim.SimConfig:
     return sim.SimConfig(**{"rotor_lead": sim.MOTOR_TIME_CONSTANT, **overrides})
 
 
+def harness_controller(dist: Distributions | None = None, **overrides) -> mpc.Controller:
+    """The harness's controller: `MPCConfig()` with the latency estimate of its delay
+    compensation at the middle of the latencies the trials draw (`dist.latency`, 7.5 ms
+    by default), which the robot's software would have measured. `overrides` replace
+    MPCConfig fields."""
+    dist = dist or Distributions()
+    latency = 0.5 * (dist.latency[0] + dist.latency[1])
+    return mpc.Controller(mpc.MPCConfig(**{"actuation_latency": latency, **overrides}))
+
+
 def traverse_duration(dist: Distributions) -> float:
     """[s] of a traverse trial: the longest lead, the longest strip and its keep-out
     crossed at the slowest speed, then `HOPS_AFTER_TIME`."""
@@ -251,14 +261,15 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     batch: trials per compiled batch (default: 4 per device on a CPU, see the module
     docstring, 256 per device otherwise); out_dir: the JSON report is rewritten there
     after every batch (partial results); progress(done, total): called after every
-    batch. config: default `loop_config()`. Returns the report (`report`)."""
+    batch. config: default `loop_config()`; controller: default `harness_controller(dist)`.
+    Returns the report (`report`)."""
     if name not in scenarios.SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
-    controller = controller or mpc.Controller(mpc.MPCConfig())
-    config = config or loop_config()
     dist = dist or Distributions()
+    controller = controller or harness_controller(dist)
+    config = config or loop_config()
     duration = duration or default_duration(name, dist)
     ticks = int(round(duration / controller.config.dt))
     params = DashParams.default().astype(dtype)

@@ -29,7 +29,8 @@ Choices the paper leaves open, made here:
   shooting: the first iterate has no defects); the previous *state* trajectory is not
   passed to FDDP as `X_init`, so FDDP's gap closing acts only within a solve.
 - Delay compensation: the state a tick receives is `t - state_time` old, and the
-  command it computes acts only `MPCConfig.actuation_latency` after the tick. Both are
+  command it computes acts only `MPCConfig.actuation_latency` (an estimate) after the
+  tick. Both are
   known up to the latency estimate, and so are the commands that act in between (the
   last two sent, kept in `ControllerState.sent`): `predict` rolls the model forward
   over that window with them, and the plan starts from the predicted state at
@@ -108,8 +109,10 @@ class MPCConfig:
     mu_init: the solver's initial Levenberg-Marquardt regularisation;
     compensate_delay: predict the measured state forward to when the command acts
     (`Controller.predict`); actuation_latency [s]: the controller's estimate of the time
-    from its tick to the command acting (compute, link, ESC); the default 7.5 ms is the
-    middle of the 0 to 15 ms the Monte Carlo harness draws.
+    from its tick to the command acting (compute, link, ESC): 0 for the ideal loop, where
+    commands act at once (the prediction then covers the state's age only); the Monte
+    Carlo harness sets the middle of the latencies it draws (`montecarlo.harness_controller`),
+    the deploy configuration the robot's measured latency.
     """
 
     horizon: int = 20
@@ -126,7 +129,7 @@ class MPCConfig:
     fallback_descent: float = 1.0
     mu_init: float = 1e-4
     compensate_delay: bool = True
-    actuation_latency: float = 0.0075
+    actuation_latency: float = 0.0
 
     def __post_init__(self):
         def need(ok, name, rule):

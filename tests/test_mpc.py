@@ -252,7 +252,7 @@ def test_one_compiled_controller_serves_every_scenario(params, controller):
     assert not contacts["fly"].any()
 
 
-def test_delay_compensation_predicts_with_the_sent_commands(params, controller):
+def test_delay_compensation_predicts_with_the_sent_commands(params):
     """`predict` takes a 37.5 ms old state (state age 30 ms plus the latency estimate) to
     when the command acts, with the command sent before the last one until the last one
     starts acting and the last one after: close to a fine integration of the same
@@ -260,6 +260,7 @@ def test_delay_compensation_predicts_with_the_sent_commands(params, controller):
     unusable state, it returns the state unchanged."""
     from dash_jax import contact
 
+    controller = mpc.Controller(mpc.MPCConfig(actuation_latency=0.0075))
     task = _hover_task(params)
     x = state.make_state((0.0, 0.0, 1.5), quat.from_axis_angle(jnp.array([1.0, 0, 0]), 0.1),
                          0.0, (0.3, -0.2, 0.5), (0.5, 0.2, 0.0), 0.0)
