@@ -50,24 +50,34 @@ def lu_factor(A):
     return T, perm
 
 
+def _forward(L, rows, unit: bool):
+    """y with L y = rows (lower triangular L, rows a list of n right-hand-side rows)."""
+    ys = []
+    for i, yi in enumerate(rows):
+        for j in range(i):
+            yi = yi - L[i, j] * ys[j]
+        ys.append(yi if unit else yi / L[i, i])
+    return ys
+
+
+def _backward(U, ys):
+    """x with U x = y (upper triangular U, ys a list of n rows), as an (n, ...) array."""
+    n = len(ys)
+    xs = [None] * n
+    for i in reversed(range(n)):
+        xi = ys[i]
+        for j in range(i + 1, n):
+            xi = xi - U[i, j] * xs[j]
+        xs[i] = xi / U[i, i]
+    return jnp.stack(xs)
+
+
 def lu_solve(lu, perm, b):
     """x with A x = b from `lu_factor(A)`; b (n,) or (n, m). Linear in b."""
     B, vector = _as_matrix(b)
-    n = lu.shape[0]
     B = B[perm]
-    ys = []
-    for i in range(n):  # L y = P b (unit diagonal)
-        yi = B[i]
-        for j in range(i):
-            yi = yi - lu[i, j] * ys[j]
-        ys.append(yi)
-    xs = [None] * n
-    for i in reversed(range(n)):  # U x = y
-        xi = ys[i]
-        for j in range(i + 1, n):
-            xi = xi - lu[i, j] * xs[j]
-        xs[i] = xi / lu[i, i]
-    X = jnp.stack(xs)
+    ys = _forward(lu, list(B), unit=True)  # L y = P b (unit diagonal)
+    X = _backward(lu, ys)  # U x = y
     return X[:, 0] if vector else X
 
 
@@ -112,20 +122,7 @@ def cholesky(A):
 def cho_solve(L, b):
     """x with L L^T x = b; b (n,) or (n, m). Linear in b."""
     B, vector = _as_matrix(b)
-    n = L.shape[0]
-    ys = []
-    for i in range(n):
-        yi = B[i]
-        for j in range(i):
-            yi = yi - L[i, j] * ys[j]
-        ys.append(yi / L[i, i])
-    xs = [None] * n
-    for i in reversed(range(n)):
-        xi = ys[i]
-        for j in range(i + 1, n):
-            xi = xi - L[j, i] * xs[j]
-        xs[i] = xi / L[i, i]
-    X = jnp.stack(xs)
+    X = _backward(L.T, _forward(L, list(B), unit=False))
     return X[:, 0] if vector else X
 
 
