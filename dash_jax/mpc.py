@@ -30,12 +30,12 @@ Choices the paper leaves open, made here:
   passed to FDDP as `X_init`, so FDDP's gap closing acts only within a solve.
 - Delay compensation: the state a tick receives is `t - state_time` old, and the
   command it computes acts only `MPCConfig.actuation_latency` (an estimate) after the
-  tick. Both are
-  known up to the latency estimate, and so are the commands that act in between (the
-  last two sent, kept in `ControllerState.sent`): `predict` rolls the model forward
-  over that window with them, and the plan starts from the predicted state at
-  t + latency, with the reference taken at that time too. Without it the plan starts
-  from where the robot was and its first control acts where the robot is no longer.
+  tick. The commands that act in between are known (the last two sent, kept in
+  `ControllerState.sent`): `predict` rolls the model forward over that window with
+  them, and the plan starts from the predicted state at t + latency, with the reference
+  taken at that time too. Without it the plan starts from where the robot was and its
+  first control acts where the robot is no longer. In the ideal loop (no latency, a
+  current state) the window is empty and the prediction changes nothing.
 - The task (weights, reference, obstacles, terrain, parameters) is `task.Task`.
 - References are piecewise-linear position paths (`task.Reference`): position hold is one
   waypoint, a velocity command two; the reference velocity is the path's slope and the
