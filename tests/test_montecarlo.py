@@ -76,13 +76,14 @@ def test_a_small_monte_carlo_reports_every_trial(small_report):
 
 
 def test_a_batched_trial_equals_its_replay(params, small_report):
-    """The trial of a seed run alone through `sim.simulate` gives the batch's result."""
+    """The trial of a seed run alone through `sim.simulate`, in the harness's loop
+    (`montecarlo.loop_config`), gives the batch's result."""
     rep, _ = small_report
     row = rep["results"][1]
     trial = montecarlo.draw(row["seed"], "hop", 0.6, montecarlo.Distributions())
     sc, pl, cond, x0 = montecarlo.build(trial, "hop", 0.6, DashParams.default())
-    res = sim.simulate(SMALL, sc.task, pl, x0, 0.6, sim.SimConfig(), seed=row["seed"],
-                       conditions=cond)
+    res = sim.simulate(SMALL, sc.task, pl, x0, 0.6, montecarlo.loop_config(),
+                       seed=row["seed"], conditions=cond)
     one = montecarlo.evaluate("hop", trial, sc, res)
     for k in ("hops_per_s", "max_tilt_deg", "horizontal_drift_m"):
         assert one["metrics"][k] == pytest.approx(row["metrics"][k], rel=1e-6, abs=1e-9)
