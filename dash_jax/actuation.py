@@ -149,6 +149,14 @@ def motor_speed_for_thrust(params: DashParams, thrust):
     return jnp.sqrt(jnp.maximum(thrust, 0.0) / params.thrust_coefficient)
 
 
+def lag_factor(time_constant, dt):
+    """a of one step dt [s] of a first-order lag x+ = x + a (target - x) with time
+    constant [s] (exact for a constant target): 1 - exp(-dt / time_constant), 1 (instant)
+    for a time constant of 0."""
+    tau = jnp.asarray(time_constant)
+    return jnp.where(tau > 0, -jnp.expm1(-dt / jnp.maximum(tau, 1e-12)), 1.0)
+
+
 def speed_lead(params: DashParams, target, estimate, time_constant, dt):
     """Rotor-lag compensation of the inner loop: (speed command, new estimate) [rad/s].
 
@@ -161,8 +169,7 @@ def speed_lead(params: DashParams, target, estimate, time_constant, dt):
     time_constant 0 sends the target (no lead)."""
     lo = motor_speed_for_thrust(params, params.thrust_min)
     hi = motor_speed_for_thrust(params, params.thrust_max)
-    tau = jnp.asarray(time_constant)
-    a = jnp.where(tau > 0, -jnp.expm1(-dt / jnp.maximum(tau, 1e-12)), 1.0)
+    a = lag_factor(time_constant, dt)
     command = jnp.clip(estimate + (target - estimate) / a, lo, hi)
     return command, estimate + a * (command - estimate)
 

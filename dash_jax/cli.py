@@ -86,7 +86,6 @@ def _setup(args):
 
 
 def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
-    import dataclasses
 
     import jax
     import numpy as np
@@ -209,7 +208,6 @@ def scenario_kwargs(args, name, duration=None) -> dict:
 
 def plant_params(args, params):
     """The plant's parameters: the controller's, with the command line's model errors."""
-    import dataclasses
 
     scale = {"body_mass": args.plant_mass_scale, "leg_mass": args.plant_mass_scale,
              "spring_stiffness": args.plant_spring_scale,

@@ -84,7 +84,7 @@ class SimConfig:
     state delay a run may ask for (the length of the state history); rotor_lead [s]:
     the inner loop's estimate of the rotor time constant for its rotor-lag compensation
     (`actuation.speed_lead`; 0, the default of the ideal loop: none, the target speed is
-    sent; `REAL_LOOP` sets `MOTOR_TIME_CONSTANT`).
+    sent; the Monte Carlo's `montecarlo.loop_config` sets `MOTOR_TIME_CONSTANT`).
 
     Defaults of `conditions()` (the ideal loop; `MOTOR_TIME_CONSTANT` and `SERVO_RATE`
     are the documented values of a real one): actuation_latency 0 s, state_delay 0 s,
@@ -216,9 +216,7 @@ def measure(x, key, noise):
 def _first_order(current, target, time_constant, dt):
     """One step of a first-order lag (exact for a constant target); instant when the
     time constant is 0."""
-    a = jnp.where(time_constant > 0, -jnp.expm1(-dt / jnp.maximum(time_constant, 1e-12)),
-                  1.0)
-    return current + a * (target - current)
+    return current + actuation.lag_factor(time_constant, dt) * (target - current)
 
 
 def actuate(task: task_lib.Task, pl: Plant, cond: Conditions, act: Actuators,
