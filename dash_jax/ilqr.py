@@ -352,9 +352,8 @@ def box_qp(H, g, lower, upper, x0, iterations: int):
     rows/cols on clamped entries). At most `iterations` projected-Newton steps in a
     `lax.while_loop` that stops at the first step that no trial length improves: the
     iterate is then a fixed point (the next step would be the same), so stopping there
-    gives the result of the full budget. From a warm start at the last solution that is
-    usually after one or two steps. Forward-mode only (the solver never differentiates
-    it).
+    gives the result of the full budget. Not reverse-differentiable (a while_loop); the
+    solver never differentiates it.
     """
     n = g.shape[0]
     eye = jnp.eye(n, dtype=H.dtype)
