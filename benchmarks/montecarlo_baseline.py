@@ -13,9 +13,15 @@ and crash rates with 95 % intervals, the checks that failed (counts), the crash
 reasons, the factors whose range splits success most (success rate in the lower and
 upper third of each factor's range) and the wall time; the full per-trial reports go to
 --reports (default: next to the JSON, in montecarlo_reports/).
+
+The JSON is rewritten after every scenario, so a run that is cut off keeps the
+scenarios it finished. A run of some scenarios keeps the other scenarios of an earlier
+file in the same folder when that file has the same plant, controller and trial count
+(a 50-trial MJX run can be split over two device calls); the script prints which.
 """
 
 import argparse
+import json
 import os
 import sys
 
@@ -47,6 +53,23 @@ def factor_split(rep):
     return dict(sorted(out.items(), key=lambda kv: -abs(kv[1][0] - kv[1][1])))
 
 
+def earlier_scenarios(args, label, trials):
+    """The scenarios of an earlier JSON of this label in the output folder, when it ran
+    the same plant, controller and trial count; else {}."""
+    path = os.path.join(args.out, f"montecarlo_{label}_{jax.devices()[0].platform}.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        earlier = json.load(f)
+    if (earlier.get("plant"), earlier.get("controller"), earlier.get("trials"),
+            earlier.get("smoke")) != (args.plant, args.controller, trials, args.smoke):
+        return {}
+    kept = {k: v for k, v in earlier["scenarios"].items() if k not in args.scenarios}
+    if kept:
+        print(f"keeping {sorted(kept)} from {path}", flush=True)
+    return kept
+
+
 def main(argv=None):
     parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     parser.add_argument("--trials", type=int, default=200)
@@ -61,9 +84,11 @@ def main(argv=None):
     config = montecarlo.loop_config(plant_kind=KINDS[args.plant](), **loop_options)
     controller = montecarlo.harness_controller(**mpc_options)
     label = args.plant + ("" if args.controller == "current" else f"_{args.controller}")
-    reports = args.reports or os.path.join(output_dir(args), "montecarlo_reports")
+    args.out = output_dir(args)  # one folder for every write below, smoke runs included
+    reports = args.reports or os.path.join(args.out, "montecarlo_reports")
     out = {"plant": args.plant, "trials": trials, "controller": args.controller,
-           "mpc_options": mpc_options, "loop_options": loop_options, "scenarios": {}}
+           "mpc_options": mpc_options, "loop_options": loop_options,
+           "scenarios": earlier_scenarios(args, label, trials)}
     for name in args.scenarios:
         duration = 0.3 if args.smoke else None
 
@@ -85,7 +110,7 @@ def main(argv=None):
         out["scenarios"][name].update({
             "crash_reasons": crashes, "failed_seeds": [r["seed"] for r in rep["failed"]],
             "success_low_vs_high_third_of_each_factor": factor_split(rep)})
-    write(f"montecarlo_{label}", out, args)
+        write(f"montecarlo_{label}", out, args)
 
 
 if __name__ == "__main__":

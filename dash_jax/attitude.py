@@ -16,6 +16,7 @@ scales the angles down together when they saturate (the moment direction is kept
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax.numpy as jnp
 
@@ -71,4 +72,42 @@ def vane_angles(params: DashParams, thrust, q, omega, q_desired, omega_desired,
     return actuation.allocate(params, thrust, tau).vane_angles
 
 
-__all__ = ["AttitudeGains", "attitude_error", "moment", "vane_angles"]
+class InnerCommand(NamedTuple):
+    """One inner-loop step: speed_command [rad/s] (equal for both motors, to the ESCs),
+    vane_angles (4,) [rad] (servo targets), speed_estimate [rad/s] (the rotor model's
+    new state, `actuation.speed_lead`)."""
+
+    speed_command: jnp.ndarray
+    vane_angles: jnp.ndarray
+    speed_estimate: jnp.ndarray
+
+
+def inner_loop(params: DashParams, thrust, vane_feedforward, q_desired, omega_desired, q,
+               omega, speed_estimate, rotor_lead: float, dt: float, gains: AttitudeGains,
+               use_attitude: bool = True) -> InnerCommand:
+    """The loop between MPC ticks, as the simulator and the robot run it.
+
+    From the MPC's command (thrust T_p [N], its vanes (4,) [rad] as the feedforward
+    moment, the attitude target q_desired (4,) w-x-y-z world <- body and omega_desired
+    (3,) [rad/s, body]) and the IMU's q (4,) and omega (3,): the motor speed command with
+    the rotor-lag lead (`actuation.speed_lead`, time constant rotor_lead [s], static; 0:
+    none) and the vane targets of `vane_angles`. The vanes' moment scales with the thrust
+    the rotors make now, so with the lead on the allocation uses the rotor model's
+    thrust rather than the commanded one. use_attitude=False (static) sends the MPC's
+    vanes as they are."""
+    speed_target = actuation.motor_command(params, thrust).motor_speeds[0]
+    speed_cmd, estimate = actuation.speed_lead(params, speed_target, speed_estimate,
+                                               rotor_lead, dt)
+    thrust_now = (actuation.propeller_thrust(params, jnp.stack([estimate, estimate]))
+                  if rotor_lead > 0 else thrust)
+    if use_attitude:
+        ff = actuation.thrust_wrench(params, thrust, vane_feedforward).moment
+        target = vane_angles(params, thrust_now, q, omega, q_desired, omega_desired, gains,
+                             feedforward=ff)
+    else:
+        target = vane_feedforward
+    return InnerCommand(speed_cmd, target, estimate)
+
+
+__all__ = ["AttitudeGains", "attitude_error", "moment", "vane_angles", "InnerCommand",
+           "inner_loop"]

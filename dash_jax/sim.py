@@ -225,22 +225,12 @@ def actuate(task: task_lib.Task, pl: Plant, cond: Conditions, act: Actuators,
     the command and the IMU's attitude and rate into vane targets; the rotors lag the
     speed the controller commands and the servos slew at most servo_rate. Returns
     (u applied (5,) = [T_p produced by the plant's rotors, vanes], new Actuators)."""
-    ctrl = task.params
     dt = config.plant_dt
-    speed_target = actuation.motor_command(ctrl, cmd.thrust).motor_speeds[0]
-    speed_cmd, estimate = actuation.speed_lead(ctrl, speed_target, act.speed_estimate,
-                                               config.rotor_lead, dt)
-    # the vanes' moment scales with the thrust the rotors make now: with the rotor model
-    # on, allocate with its estimate rather than the commanded thrust
-    thrust_now = (actuation.propeller_thrust(ctrl, jnp.stack([estimate, estimate]))
-                  if config.rotor_lead > 0 else cmd.thrust)
-    if config.inner_loop:
-        ff = actuation.thrust_wrench(ctrl, cmd.thrust, cmd.vane_angles).moment
-        target = attitude.vane_angles(ctrl, thrust_now, state.quaternion(x_imu),
-                                      state.body_rate(x_imu), cmd.orientation,
-                                      cmd.angular_velocity, config.gains, feedforward=ff)
-    else:
-        target = cmd.vane_angles
+    inner = attitude.inner_loop(task.params, cmd.thrust, cmd.vane_angles, cmd.orientation,
+                                cmd.angular_velocity, state.quaternion(x_imu),
+                                state.body_rate(x_imu), act.speed_estimate,
+                                config.rotor_lead, dt, config.gains, config.inner_loop)
+    speed_cmd, target, estimate = inner
     speed = _first_order(act.motor_speed, speed_cmd, cond.motor_time_constant, dt)
     step = jnp.clip(target - act.vanes, -cond.servo_rate * dt, cond.servo_rate * dt)
     vanes = act.vanes + step
@@ -428,6 +418,15 @@ class SimResult:
             with open(summary_path, "w") as fh:
                 json.dump(summary if summary is not None else metrics.summarize(self), fh,
                           indent=2)
+
+    def window(self, keep) -> SimResult:
+        """The run at the plant steps where keep [T] (bool) holds; the tick arrays and
+        the scalars are kept whole."""
+        keep = np.asarray(keep, bool)
+        return dataclasses.replace(self, **{
+            name: np.asarray(getattr(self, name))[keep] for name in (
+                "t", "X", "thrust", "vanes", "mode", "step_status", "body_clearance",
+                "energy", "reference", "reference_velocity", "keep_out")})
 
     @staticmethod
     def load(path_npz: str) -> SimResult:
