@@ -425,6 +425,54 @@ def _replay(args, out) -> int:
     return 0 if all(c["passed"] for c in summary["checks"].values()) else 1
 
 
+def _deploy(args) -> int:
+    """The deploy loop on the robot's computer (dash_jax.deploy.runtime)."""
+    from dash_jax.deploy import config, runtime
+
+    try:
+        cfg = config.load(args.config)
+    except config.ConfigError as e:
+        print(f"dash-jax deploy: {e}", file=sys.stderr)
+        return 64
+    return runtime.main(cfg)
+
+
+def _sitl(args) -> int:
+    from dash_jax.deploy import sitl
+
+    return sitl.main(args)
+
+
+def _replay_log(args) -> int:
+    """A deploy log's summary and plots, as for a simulated run."""
+    from dash_jax import plots, scenarios
+    from dash_jax.deploy import log
+
+    _setup(args)
+    data = log.read(args.log)
+    name = data.header["scenario"]
+    sc = scenarios.SCENARIOS[name](log.header_params(data.header))
+    result = log.to_result(data, sc.task, data.header["mpc_dt"])
+    summary = scenarios.evaluate(name, result, sc)
+    summary["deploy"] = {"events": [{k: e[k] for k in ("t", "event", "reason", "detail")}
+                                    for e in data.events], "footer": data.footer}
+    stem = os.path.splitext(os.path.basename(args.log))[0]
+    folder = os.path.join(args.out, stem)
+    os.makedirs(folder, exist_ok=True)
+    import json
+
+    with open(os.path.join(folder, f"{stem}.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    figures = [] if args.no_plots else plots.scenario_figures(result, stem, folder)
+    for e in data.events:
+        t = "" if e["t"] is None else f" at t = {e['t']:.3f} s"
+        print(f"  event {e['event']}{t}" + (f": {e['reason']}" if e["reason"] else ""))
+    if data.footer is None:
+        print("  (the log has no footer: the run was cut off)")
+    _print_summary(f"{name} (deploy log {stem})", summary, figures)
+    return 0 if all(c["passed"] for c in summary["checks"].values()) else 1
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="dash-jax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -455,6 +503,23 @@ def main(argv=None) -> int:
                    help="no randomness (every trial the nominal scenario)")
     p.add_argument("--show", type=int, default=20, help="failed trials listed")
     p.set_defaults(func=_montecarlo)
+    p = sub.add_parser("deploy", help="run the controller on the robot (or its SITL twin): "
+                       "MAVLink to PX4, watchdogs, logs")
+    p.add_argument("--config", required=True, help="deploy TOML file (examples/sitl.toml)")
+    p.set_defaults(func=_deploy)
+    p = sub.add_parser("sitl", help="software-in-the-loop twin: a plant that speaks PX4's "
+                       "and the motion capture's MAVLink over UDP")
+    from dash_jax.deploy import sitl
+
+    sitl.add_arguments(p)
+    p.set_defaults(func=_sitl)
+    p = sub.add_parser("replay", help="summary and plots of a deploy log")
+    p.add_argument("log", help="a deploy log (.jsonl)")
+    p.add_argument("--out", default="results", help="output folder")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--float32", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--cache", default=None, help=argparse.SUPPRESS)
+    p.set_defaults(func=_replay_log)
     p = sub.add_parser("flight", help="free flight under an allocated thrust and moment")
     p.add_argument("--thrust-ratio", type=float, default=1.05)
     p.add_argument("--duration", type=float, default=2.0)

@@ -1,0 +1,94 @@
+"""Benchmark of the deploy loop against its SITL twin: latency, jitter, deadline misses.
+
+    python benchmarks/deploy_loop.py                  # 60 s hop, the robot's limits
+    python benchmarks/deploy_loop.py --duration 20    # the 20 s acceptance hop
+    python benchmarks/deploy_loop.py --smoke          # 3 s, to a temporary folder
+
+Runs `dash_jax.deploy.sitl` and `dash-jax deploy` as two processes on loopback UDP
+(`dash_jax.deploy.stack`) with the robot's limits (tick budget 30 ms, overrun 60 ms) and
+writes benchmarks/results/deploy_loop_<duration>s_<backend>.json with, from the deploy
+log:
+- end-to-end latency, state packet in -> actuator packet out: the attitude path (the
+  newest ATTITUDE_QUATERNION in -> the SET_ACTUATOR_CONTROL_TARGET computed from it out)
+  and the MPC path (the state packet a tick was computed from in -> the first actuator
+  packet carrying that tick's command out), median and p99 [ms];
+- jitter of both loops: the period's median, p99 and standard deviation [ms];
+- deadline misses: MPC ticks over the 30 ms budget, attitude ticks started more than a
+  period late, per minute, and the compiled step's time (median, p99);
+- the hop acceptance checks (`scenarios.check`) on the emulator's true trajectory over
+  the armed window.
+The emulator shares this machine's cores with the controller, as SITL on the robot's
+computer would not: a figure of this machine, not of the robot's i7.
+"""
+
+import argparse
+import os
+import sys
+import tempfile
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import add_output_args, write  # noqa: E402
+
+from dash_jax import metrics, scenarios, sim  # noqa: E402
+from dash_jax.deploy import log as log_lib  # noqa: E402
+from dash_jax.deploy import stack  # noqa: E402
+
+
+def stats(values):
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return None
+    return {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)),
+            "std_ms": float(np.std(v)), "max_ms": float(np.max(v)), "n": int(v.size)}
+
+
+def main(argv=None):
+    parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser.add_argument("--duration", type=float, default=60.0, help="hop time [s]")
+    parser.add_argument("--cache", default=None, help="compilation cache folder")
+    args = parser.parse_args(argv)
+    duration = 3.0 if args.smoke else args.duration
+    folder = tempfile.mkdtemp(prefix="dash_deploy_loop_")
+    run = stack.run(folder, deploy={"task": {"duration_s": duration}}, cache=args.cache,
+                    timeout=duration + 300.0)
+    print(run.deploy_output[-3000:])
+    if run.deploy_log is None:
+        raise SystemExit(f"deploy wrote no log; output:\n{run.deploy_output}")
+    data = log_lib.read(run.deploy_log)
+    att, ticks = data.att, data.ticks
+    armed = (att["t"] >= 0) & (att["phase"] == "NOMINAL")
+    minutes = duration / 60.0
+    mpc_periods = np.diff(ticks["t"]) * 1e3
+    out = {
+        "duration_s": duration, "deploy_exit_code": run.deploy_code,
+        "events": [{k: e[k] for k in ("t", "event", "reason", "detail")}
+                   for e in data.events],
+        "latency_attitude_path": stats(att["latency_att_ms"][armed]),
+        "latency_mpc_path": stats(att["latency_mpc_ms"][armed]),
+        "attitude_period": stats(att["period_ms"][armed]),
+        "mpc_period": stats(mpc_periods),
+        "mpc_tick": stats(ticks["tick_ms"]), "mpc_solve": stats(ticks["solve_ms"]),
+        "mpc_deadline_misses": int(np.sum(ticks["late"] > 0)),
+        "mpc_deadline_misses_per_min": float(np.sum(ticks["late"] > 0) / minutes),
+        "mpc_ticks": int(ticks["t"].size),
+        "attitude_deadline_misses": int(data.footer["att_deadline_misses"]),
+        "attitude_deadline_misses_per_min": float(data.footer["att_deadline_misses"]
+                                                  / minutes),
+        "footer": data.footer,
+    }
+    path = os.path.join(run.sitl_folder, "sitl_result.npz")
+    if os.path.exists(path):
+        result = sim.SimResult.load(path)
+        summary = metrics.summarize(result.window(result.t <= duration))
+        out["plant_summary"] = {k: summary[k] for k in (
+            "crashed", "hops", "hops_per_s", "max_tilt_deg", "horizontal_drift_m")}
+        out["hop_checks"] = {k: {"value": v, "passed": ok}
+                             for k, (v, ok) in scenarios.check("hop", summary).items()}
+    write(f"deploy_loop_{duration:g}s", out, args)
+
+
+if __name__ == "__main__":
+    main()
