@@ -3,6 +3,7 @@
     [link]                       # pymavlink connection strings (protocol.py)
     px4 = "udpin:127.0.0.1:14540"
     mocap = "udpin:127.0.0.1:14570"
+    baud = 921600                # of a serial link ("/dev/ttyTHS1")
     heartbeat_timeout_s = 1.5    # PX4 sends 1 Hz: 1.5 missed periods is a loss
     wait_for_vehicle_s = 30.0    # first heartbeat and a fresh state, else exit
 
@@ -77,6 +78,7 @@ class DeployConfig:
 
     px4: str = "udpin:" + protocol.PX4_URL
     mocap: str = "udpin:" + protocol.MOCAP_URL
+    baud: int = 921600
     heartbeat_timeout_s: float = 1.5
     wait_for_vehicle_s: float = 30.0
     attitude_hz: float = 200.0
@@ -116,6 +118,7 @@ class DeployConfig:
 _KEYS = {
     ("link", "px4"): ("px4", str, None, "a pymavlink connection string"),
     ("link", "mocap"): ("mocap", str, None, "a pymavlink connection string"),
+    ("link", "baud"): ("baud", int, _positive, "> 0"),
     ("link", "heartbeat_timeout_s"): ("heartbeat_timeout_s", float, _positive, "> 0"),
     ("link", "wait_for_vehicle_s"): ("wait_for_vehicle_s", float, _positive, "> 0"),
     ("rates", "attitude_hz"): ("attitude_hz", float, lambda v: 50 <= v <= 1000,

@@ -279,7 +279,7 @@ class Deploy:
         from pymavlink import mavutil
 
         kw = dict(source_system=protocol.PX4_SYSTEM, source_component=protocol.ONBOARD_COMPONENT,
-                  dialect="common")
+                  dialect="common", baud=self.cfg.baud)
         self.px4 = mavutil.mavlink_connection(self.cfg.px4, **kw)
         self.mocap = mavutil.mavlink_connection(self.cfg.mocap, **kw)
         self.receivers = [Receiver(c, self.meas, self.stop_event, self.cfg.leg_sensor)

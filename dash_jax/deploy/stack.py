@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import time
+import tomllib
 
 
 def free_udp_ports(n: int) -> list[int]:
@@ -68,22 +69,27 @@ class StackRun:
 def run(folder: str, deploy: dict | None = None, sitl: list | None = None,
         cache: str | None = None, sitl_duration: float | None = None,
         kill_sitl_after: float | None = None, timeout: float = 300.0,
-        python: str = sys.executable, pin: bool = True) -> StackRun:
+        python: str = sys.executable, pin: bool = True, base: str | None = None) -> StackRun:
     """Start the emulator, then the deploy loop with `deploy` merged into its
-    configuration ({section: {key: value}}; links on free ports, the log in folder/logs,
-    the compilation cache `cache`), wait for deploy to end, then stop the emulator
-    (SIGTERM) so it writes its files. kill_sitl_after [s after the vehicle is armed,
-    as seen in deploy's output]: SIGKILL the emulator then (a crashed PX4 link).
+    configuration ({section: {key: value}}) over the TOML file `base` (links on free
+    ports, the log in folder/logs, the compilation cache `cache`), wait for deploy to
+    end, then stop the emulator (SIGTERM) so it writes its files. kill_sitl_after [s
+    after the vehicle is armed, as seen in deploy's output]: SIGKILL the emulator then
+    (a crashed PX4 link).
     pin: on a machine of two or more cores, run the emulator on the last core and deploy
     on the others, as the twin of a separate flight controller (Linux only)."""
     os.makedirs(folder, exist_ok=True)
     px4_port, mocap_port = free_udp_ports(2)
-    sections = {"link": {"px4": f"udpin:127.0.0.1:{px4_port}",
-                         "mocap": f"udpin:127.0.0.1:{mocap_port}",
-                         "wait_for_vehicle_s": 120.0},
-                "log": {"folder": os.path.join(os.path.abspath(folder), "logs")}}
+    sections = {}
+    if base is not None:
+        with open(base, "rb") as f:
+            sections = tomllib.load(f)
+    sections.setdefault("link", {}).update({"px4": f"udpin:127.0.0.1:{px4_port}",
+                                            "mocap": f"udpin:127.0.0.1:{mocap_port}",
+                                            "wait_for_vehicle_s": 120.0})
+    sections.setdefault("log", {})["folder"] = os.path.join(os.path.abspath(folder), "logs")
     if cache is not None:
-        sections["controller"] = {"compilation_cache": os.path.abspath(cache)}
+        sections.setdefault("controller", {})["compilation_cache"] = os.path.abspath(cache)
     for section, table in (deploy or {}).items():
         sections.setdefault(section, {}).update(table)
     config_path = write_config(os.path.join(folder, "deploy.toml"), sections)
