@@ -161,6 +161,17 @@ def test_slow_tick_is_an_overrun(tmp_path, cache):
     _within_deadline(_check_failsafe(run, "tick_overrun"))
 
 
+def test_controller_exception(tmp_path, cache):
+    run = _run(tmp_path, cache, deploy={"debug": {"raise_after_s": 1.0}})
+    fail = _check_failsafe(run, "controller_exception")
+    assert "injected controller fault" in fail["detail"]["message"]
+
+
+def test_sigint_lands_and_disarms(tmp_path, cache):
+    run = _run(tmp_path, cache, duration=5.0, sigint_after=1.0)
+    _check_failsafe(run, "sigint")
+
+
 def test_refuses_to_arm_over_the_tick_budget(tmp_path, cache):
     run = _run(tmp_path, cache, deploy={"limits": {"tick_budget_ms": 0.5,
                                                    "max_tick_ms": 0.5}})

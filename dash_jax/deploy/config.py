@@ -42,6 +42,7 @@
     [debug]                      # fault injection for tests and benchmarks
     slow_tick_ms = 0.0           # extra time added to every MPC tick ...
     slow_tick_after_s = 0.0      # ... from this long after arming
+    raise_after_s = 0.0          # the controller raises from this long after arming (0: never)
 
 Every section and key is optional (the defaults above); an unknown section or key, a
 wrong type or a value out of range raises `ConfigError` naming it, with the file.
@@ -101,6 +102,7 @@ class DeployConfig:
     log_folder: str = "deploy_logs"
     slow_tick_ms: float = 0.0
     slow_tick_after_s: float = 0.0
+    raise_after_s: float = 0.0
 
     @property
     def mpc_config(self) -> mpc.MPCConfig:
@@ -149,6 +151,7 @@ _KEYS = {
     ("log", "folder"): ("log_folder", str, lambda v: v != "", "a folder"),
     ("debug", "slow_tick_ms"): ("slow_tick_ms", float, _nonnegative, ">= 0"),
     ("debug", "slow_tick_after_s"): ("slow_tick_after_s", float, _nonnegative, ">= 0"),
+    ("debug", "raise_after_s"): ("raise_after_s", float, _nonnegative, ">= 0 (0: never)"),
 }
 _SECTIONS = sorted({s for s, _ in _KEYS})
 

@@ -412,6 +412,8 @@ class Deploy:
                 solve = time.perf_counter() - t0
                 if slow > 0 and t >= self.cfg.slow_tick_after_s:
                     time.sleep(slow)
+                if 0 < self.cfg.raise_after_s <= t:
+                    raise RuntimeError("injected controller fault (debug.raise_after_s)")
             except Exception as e:  # the watchdog lands the robot; the log says why
                 self.mpc_error = f"{type(e).__name__}: {e}"
                 self.tick_started = None

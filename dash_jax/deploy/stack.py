@@ -68,14 +68,15 @@ class StackRun:
 
 def run(folder: str, deploy: dict | None = None, sitl: list | None = None,
         cache: str | None = None, sitl_duration: float | None = None,
-        kill_sitl_after: float | None = None, timeout: float = 300.0,
+        kill_sitl_after: float | None = None, sigint_after: float | None = None,
+        timeout: float = 300.0,
         python: str = sys.executable, pin: bool = True, base: str | None = None) -> StackRun:
     """Start the emulator, then the deploy loop with `deploy` merged into its
     configuration ({section: {key: value}}) over the TOML file `base` (links on free
     ports, the log in folder/logs, the compilation cache `cache`), wait for deploy to
     end, then stop the emulator (SIGTERM) so it writes its files. kill_sitl_after [s
     after the vehicle is armed, as seen in deploy's output]: SIGKILL the emulator then
-    (a crashed PX4 link).
+    (a crashed PX4 link); sigint_after: send deploy SIGINT then (an operator's Ctrl-C).
     pin: on a machine of two or more cores, run the emulator on the last core and deploy
     on the others, as the twin of a separate flight controller (Linux only)."""
     os.makedirs(folder, exist_ok=True)
@@ -121,13 +122,18 @@ def run(folder: str, deploy: dict | None = None, sitl: list | None = None,
                     dep.send_signal(signal.SIGINT)
                     dep.wait(30)
                     break
-                if kill_sitl_after is not None and sim_proc.poll() is None:
-                    if armed_at is None:
-                        with open(deploy_out_path) as f:
-                            if "deploy: armed" in f.read():
-                                armed_at = time.monotonic()
-                    elif time.monotonic() - armed_at >= kill_sitl_after:
+                if armed_at is None and (kill_sitl_after, sigint_after) != (None, None):
+                    with open(deploy_out_path) as f:
+                        if "deploy: armed" in f.read():
+                            armed_at = time.monotonic()
+                elif armed_at is not None:
+                    since = time.monotonic() - armed_at
+                    if (kill_sitl_after is not None and since >= kill_sitl_after
+                            and sim_proc.poll() is None):
                         sim_proc.kill()
+                    if sigint_after is not None and since >= sigint_after:
+                        dep.send_signal(signal.SIGINT)
+                        sigint_after = None
                 time.sleep(0.05)
         finally:
             if dep.poll() is None:
