@@ -191,3 +191,272 @@ def synthetic_stand_data(params: DashParams, seed: int = 0, n: int = 200,
         jnp.asarray(tp), jnp.asarray(alpha)))
     vane_log = np.column_stack([tp, alpha, noisy(moments)])
     return thrust_log, yaw_log, vane_log
+
+
+# ======================================================================================
+# Trajectory identification: the physical parameters from closed-loop logs, through the
+# contact model (issue 15's first part: the plant input is the applied actuator command)
+# ======================================================================================
+# Parameters a trajectory fit can estimate: name -> (kind, scale). "log": the value is
+# nominal * exp(theta); "add": nominal + scale * theta [m]. mass_scale multiplies every
+# mass and inertia (the robot's parts grow together), inertia_scale the inertias alone.
+TRAJECTORY_PARAMETERS = {
+    "mass_scale": ("log", 1.0), "inertia_scale": ("log", 1.0),
+    "spring_stiffness": ("log", 1.0), "spring_damping": ("log", 1.0),
+    "spring_rest": ("add", 0.01), "friction": ("log", 1.0), "c4": ("log", 1.0),
+}
+# [theta] prior standard deviation and bound of each (log: 0.5 is a factor e^0.5 = 1.65
+# at one sigma, bounded to a factor 3; spring_rest: 1 cm, bounded to 5 cm)
+PRIOR_SIGMA = 0.5
+THETA_BOUND = {"log": np.log(3.0), "add": 5.0}
+# [tangent units] measurement noise of the logged states: motion capture, IMU, leg
+# sensor (montecarlo.Distributions' upper levels); the leg rate's is a 5 cm/s guess
+LOG_NOISE = dict(position=1e-3, rotation=np.deg2rad(0.5), leg=2e-3, velocity=0.02,
+                 body_rate=0.02, leg_rate=0.05)
+
+
+class TrajectoryLog(NamedTuple):
+    """A log for trajectory identification: X [T, 15] states at the sample times (any
+    noise included), U [T-1, 5] the actuator command u = [T_p, alpha_1..4] applied from
+    sample k to k+1, dt [s] the sample period; terrain of the run."""
+
+    X: np.ndarray
+    U: np.ndarray
+    dt: float
+    terrain: object
+
+    @staticmethod
+    def from_result(result, terrain) -> TrajectoryLog:
+        """From a `sim.SimResult`: its plant states, the thrust the rotors produced and
+        the servo angles (the plant's input u); X[k+1] = step(X[k], u[k+1])."""
+        U = np.column_stack([result.thrust, result.vanes])
+        return TrajectoryLog(np.asarray(result.X), U[1:], float(result.plant_dt), terrain)
+
+
+class TrajectoryFit(NamedTuple):
+    """names: fitted parameters; theta (P,): their values in the fit's coordinates;
+    values {name: physical value} (mass_scale as the total mass [kg]); sigma {name: one
+    standard deviation, same units} from the Gauss-Newton Hessian with the start states
+    marginalised; params: the fitted DashParams; cost_history [iterations + 1] (half the
+    sum of squared whitened residuals, priors included); prediction_rms_before / _after:
+    RMS whitened residual of the windows' predictions; windows, window_steps."""
+
+    names: tuple
+    theta: np.ndarray
+    values: dict
+    sigma: dict
+    params: DashParams
+    cost_history: np.ndarray
+    prediction_rms_before: float
+    prediction_rms_after: float
+    windows: int
+    window_steps: int
+
+
+def apply_parameters(params: DashParams, names, theta) -> DashParams:
+    """params with the named trajectory parameters set from theta (P,) (jittable)."""
+    changes = {}
+    p = params
+    for i, name in enumerate(names):
+        kind, scale = TRAJECTORY_PARAMETERS[name]
+        th = theta[i]
+        if name in ("mass_scale", "inertia_scale"):
+            s = jnp.exp(th)
+            keys = (("body_mass", "leg_mass") if name == "mass_scale" else ()) + (
+                "body_inertia", "leg_inertia")
+            for key in keys:
+                changes[key] = changes.get(key, getattr(p, key)) * s
+        elif kind == "add":
+            changes[name] = getattr(p, name) + scale * th
+        else:
+            changes[name] = getattr(p, name) * jnp.exp(th)
+    return dataclasses.replace(p, **changes)
+
+
+def _physical(params: DashParams, name):
+    return float(params.total_mass) if name == "mass_scale" else (
+        float(np.mean(np.diag(np.asarray(params.body_inertia)))) if name == "inertia_scale"
+        else float(getattr(params, name)))
+
+
+def _validate_names(names):
+    unknown = [n for n in names if n not in TRAJECTORY_PARAMETERS]
+    if unknown or not names:
+        raise ValueError(f"trajectory parameters must be some of "
+                         f"{sorted(TRAJECTORY_PARAMETERS)}, got {list(names)!r}")
+
+
+def fit_trajectory(params: DashParams, logs, names=("mass_scale", "spring_stiffness"),
+                   window_steps: int = 20, iterations: int = 15, contact_config=None,
+                   progress=None) -> TrajectoryFit:
+    """Fit the named parameters to logs (a `TrajectoryLog` or a list of them) by
+    minimising the multi-step prediction error of the contact model (multiple shooting).
+
+    Each log is cut into windows of `window_steps` samples. Window j starts from its own
+    estimated state s_j (a free variable whose prior is the logged state there) and is
+    rolled out with `contact.actuated_step` under the logged commands; its residuals are
+    the tangent-space errors (`state.difference`) to the logged states, whitened by
+    `LOG_NOISE`. A short window keeps the prediction from drifting far (a long log does
+    not explode) while spanning several contact events per log. Each parameter has a
+    Gaussian prior N(0, PRIOR_SIGMA) on theta and a bound (`THETA_BOUND`).
+
+    Solver: Levenberg-Marquardt on (theta, s_1..s_n) with the block structure of the
+    problem (each s_j touches one window): per-step Jacobians from `ilqr.linearize` (one
+    reverse-mode pass per step through the LCP's relaxed implicit gradient,
+    `contact_config.rho`), window sensitivities by the chain rule, the s_j eliminated by
+    their 14 x 14 Schur complements, so a step costs one reduced P x P solve. theta is
+    projected on its bounds. The covariance of theta is the inverse of the reduced
+    Gauss-Newton Hessian at the optimum (start states marginalised), scaled by the
+    residual variance when that exceeds 1 (noise levels that were too low).
+    progress(i, cost) after each iteration. Every array in float64 if x64 is on."""
+    from dash_jax import contact, ilqr, linalg, state
+
+    _validate_names(names)
+    logs = [logs] if isinstance(logs, TrajectoryLog) else list(logs)
+    if window_steps < 2:
+        raise ValueError(f"window_steps must be >= 2, got {window_steps}")
+    cfg = contact.ContactConfig(rho=1e-2) if contact_config is None else contact_config
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    P, W = len(names), window_steps
+    bound = np.array([THETA_BOUND[TRAJECTORY_PARAMETERS[n][0]] for n in names])
+
+    # windows of every log: targets Y [n, W+1, 15] (Y[:, 0] the start states' priors),
+    # commands U [n, W, 5]
+    targets, inputs, terrains = [], [], []
+    for lg in logs:
+        X, U = np.asarray(lg.X, float), np.asarray(lg.U, float)
+        if X.shape[0] != U.shape[0] + 1 or X.shape[1] != state.NX or U.shape[1] != 5:
+            raise ValueError(f"a TrajectoryLog needs X [T, 15] and U [T-1, 5], got "
+                             f"{X.shape}, {U.shape}")
+        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+            raise ValueError("a TrajectoryLog has non-finite samples")
+        for k in range(0, U.shape[0] - W + 1, W):
+            targets.append(X[k:k + W + 1])
+            inputs.append(U[k:k + W])
+            terrains.append(lg.terrain)
+    if not targets:
+        raise ValueError(f"the logs are shorter than one window ({W} steps)")
+    if len({lg.dt for lg in logs}) != 1:
+        raise ValueError("every log must have the same dt")
+    dt = logs[0].dt
+    Y = jnp.asarray(np.stack(targets), dtype)
+    Uw = jnp.asarray(np.stack(inputs), dtype)
+    terrain = jax.tree.map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *terrains)
+    whiten = jnp.asarray(1.0 / state.tangent(**LOG_NOISE), dtype)
+    n = Y.shape[0]
+
+    def dyn(x, theta, k, data):
+        U_win, terr = data
+        p = apply_parameters(params, names, theta)
+        return contact.actuated_step(p, x, U_win[k], dt, terr, cfg)[0]
+
+    def no_cost(*_):  # the Problem is used for its linearisation only
+        return jnp.zeros((), dtype)
+
+    problem = ilqr.Problem(dynamics=dyn, running_cost=no_cost, terminal_cost=no_cost, horizon=W,
+                           nx=state.NX, nu=P, ndx=state.NDX, difference=state.difference,
+                           retract=state.retract)
+    lin = ilqr.linearize(problem)
+
+    def window_rollout(s0, theta, U_win, terr):
+        def body(x, k):
+            x1 = dyn(x, theta, k, (U_win, terr))
+            return x1, x1
+
+        _, Xs = jax.lax.scan(body, s0, jnp.arange(W))
+        return jnp.concatenate([s0[None], Xs])
+
+    def residuals(S0, theta):
+        Xh = jax.vmap(window_rollout, (0, None, 0, 0))(S0, theta, Uw, terrain)
+        r = jax.vmap(jax.vmap(state.difference))(Xh, Y) * whiten  # [n, W+1, 14]
+        return r, Xh
+
+    def total_cost(S0, theta):
+        r, _ = residuals(S0, theta)
+        return 0.5 * jnp.sum(r**2) + 0.5 * jnp.sum((theta / PRIOR_SIGMA) ** 2)
+
+    @jax.jit
+    def normal_equations(S0, theta):
+        """Blocks of J^T J and J^T r at (S0, theta): Hss [n,14,14], Hst [n,14,P],
+        Htt [P,P], gs [n,14], gt [P]."""
+        r, Xh = residuals(S0, theta)
+        thetas = jnp.tile(theta, (W, 1))
+        _, A, B = jax.vmap(lambda X_, U_, T_: lin(X_, thetas, (U_, T_)))(Xh, Uw, terrain)
+
+        def sens(A_w, B_w):
+            def body(c, ab):
+                Ss, St = c
+                a, b = ab
+                Ss, St = a @ Ss, a @ St + b
+                return (Ss, St), (Ss, St)
+
+            init = (jnp.eye(state.NDX, dtype=dtype), jnp.zeros((state.NDX, P), dtype))
+            _, (Ss, St) = jax.lax.scan(body, init, (A_w, B_w))
+            return (jnp.concatenate([init[0][None], Ss]),
+                    jnp.concatenate([init[1][None], St]))
+
+        Ss, St = jax.vmap(sens)(A, B)  # [n, W+1, 14, 14], [n, W+1, 14, P]
+        Js = Ss * whiten[None, None, :, None]
+        Jt = St * whiten[None, None, :, None]
+        Hss = jnp.einsum("nkia,nkib->nab", Js, Js)
+        Hst = jnp.einsum("nkia,nkib->nab", Js, Jt)
+        Htt = jnp.einsum("nkia,nkib->ab", Jt, Jt) + jnp.eye(P, dtype=dtype) / PRIOR_SIGMA**2
+        gs = jnp.einsum("nkia,nki->na", Js, r)
+        gt = jnp.einsum("nkia,nki->a", Jt, r) + theta / PRIOR_SIGMA**2
+        return Hss, Hst, Htt, gs, gt
+
+    @jax.jit
+    def lm_step(S0, theta, lam):
+        Hss, Hst, Htt, gs, gt = normal_equations(S0, theta)
+        eye = jnp.eye(state.NDX, dtype=dtype)
+        Hss_d = Hss + lam * (eye * jnp.diagonal(Hss, axis1=1, axis2=2)[:, None, :] + 1e-9 * eye)
+        inv = jax.vmap(linalg.inv)(Hss_d)
+        reduced = (Htt + lam * jnp.diag(jnp.diag(Htt))
+                   - jnp.einsum("nsa,nst,ntb->ab", Hst, inv, Hst))
+        rhs = gt - jnp.einsum("nsa,nst,nt->a", Hst, inv, gs)
+        d_theta = -linalg.solve(reduced, rhs)
+        d_s = -jnp.einsum("nst,nt->ns", inv, gs + jnp.einsum("nta,a->nt", Hst, d_theta))
+        theta_new = jnp.clip(theta + d_theta, -bound, bound)
+        S_new = jax.vmap(state.retract)(S0, d_s)
+        return S_new, theta_new
+
+    cost = jax.jit(total_cost)
+
+    @jax.jit
+    def covariance(S0, theta):
+        Hss, Hst, Htt, _, _ = normal_equations(S0, theta)
+        inv = jax.vmap(linalg.inv)(Hss)
+        return linalg.inv(Htt - jnp.einsum("nsa,nst,ntb->ab", Hst, inv, Hst))
+
+    S0 = Y[:, 0]
+    theta = jnp.zeros(P, dtype)
+    lam = 1e-3
+    history = [float(cost(S0, theta))]
+    rms_before = float(jnp.sqrt(jnp.mean(residuals(S0, theta)[0] ** 2)))
+    for i in range(iterations):
+        for _ in range(8):  # raise the damping until the step lowers the cost
+            S_try, th_try = lm_step(S0, theta, lam)
+            c = float(cost(S_try, th_try))
+            if np.isfinite(c) and c < history[-1]:
+                S0, theta, lam = S_try, th_try, max(lam / 3.0, 1e-9)
+                break
+            lam *= 10.0
+        history.append(float(cost(S0, theta)))
+        if progress is not None:
+            progress(i, history[-1])
+        if history[-2] - history[-1] <= 1e-9 * max(history[-2], 1.0):
+            break
+    r, _ = residuals(S0, theta)
+    dof = max(int(r.size) - P - n * state.NDX, 1)
+    variance = max(float(jnp.sum(r**2)) / dof, 1.0)
+    cov = np.asarray(covariance(S0, theta)) * variance
+    fitted = apply_parameters(params, names, theta)
+    values = {nm: _physical(fitted, nm) for nm in names}
+    sigma = {}
+    for i, nm in enumerate(names):
+        kind, scale = TRAJECTORY_PARAMETERS[nm]
+        sd = float(np.sqrt(max(cov[i, i], 0.0)))
+        sigma[nm] = (values[nm] * sd) if kind == "log" else scale * sd
+    return TrajectoryFit(tuple(names), np.asarray(theta), values, sigma, fitted,
+                         np.asarray(history), rms_before,
+                         float(jnp.sqrt(jnp.mean(r**2))), n, W)
