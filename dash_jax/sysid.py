@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dash_jax import actuation
+from dash_jax import actuation, contact, ilqr, linalg, state
 from dash_jax.params import DashParams
 
 THRUST_COLUMNS = ("speed_upper", "speed_lower", "thrust")
@@ -309,8 +309,6 @@ def fit_trajectory(params: DashParams, logs, names=("mass_scale", "spring_stiffn
     Gauss-Newton Hessian at the optimum (start states marginalised), scaled by the
     residual variance when that exceeds 1 (noise levels that were too low).
     progress(i, cost) after each iteration. Every array in float64 if x64 is on."""
-    from dash_jax import contact, ilqr, linalg, state
-
     _validate_names(names)
     logs = [logs] if isinstance(logs, TrajectoryLog) else list(logs)
     if window_steps < 2:
