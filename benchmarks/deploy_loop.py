@@ -67,14 +67,19 @@ def main(argv=None):
         raise SystemExit(f"deploy wrote no log; output:\n{run.deploy_output}")
     data = log_lib.read(run.deploy_log)
     att, ticks = data.att, data.ticks
+    events = [{k: e[k] for k in ("t", "event", "reason", "detail")} for e in data.events]
+    if not ticks:  # not armed (refused: the warm-up was over the budget, or no vehicle)
+        write(f"deploy_loop_{duration:g}s", {"duration_s": duration, "armed": False,
+                                             "deploy_exit_code": run.deploy_code,
+                                             "events": events, "footer": data.footer}, args)
+        return
     armed = (att["t"] >= 0) & (att["phase"] == "NOMINAL")
     minutes = duration / 60.0
     period_ms = data.header["mpc_dt"] * 1e3
     mpc_periods = np.diff(ticks["t"]) * 1e3
     out = {
-        "duration_s": duration, "deploy_exit_code": run.deploy_code,
-        "events": [{k: e[k] for k in ("t", "event", "reason", "detail")}
-                   for e in data.events],
+        "duration_s": duration, "armed": True, "deploy_exit_code": run.deploy_code,
+        "events": events,
         "latency_attitude_path": stats(att["latency_att_ms"][armed]),
         "latency_mpc_path": stats(att["latency_mpc_ms"][armed]),
         "attitude_period": stats(att["period_ms"][armed]),
