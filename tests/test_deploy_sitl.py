@@ -109,7 +109,7 @@ def test_stack_hops_then_lands_and_disarms(tmp_path, cache):
     # on a loaded 2-core machine), and the replay's summary is the same kind as a sim's
     t_ticks = data.ticks["t"][data.ticks["t"] <= 4.0]
     assert t_ticks.size >= 0.5 * 4.0 / data.header["mpc_dt"]
-    assert np.max(np.diff(t_ticks)) < 3 * data.header["mpc_dt"]
+    assert np.max(np.diff(t_ticks)) < LIMITS["max_tick_ms"] * 1e-3
     out = str(tmp_path / "replay")
     cli.main(["replay", run.deploy_log, "--out", out, "--no-plots"])
     stem = os.path.splitext(os.path.basename(run.deploy_log))[0]
