@@ -330,50 +330,22 @@ def _result_traces(params: DashParams, task: task_lib.Task, X, t):
 
 
 # ---- host-side helpers ------------------------------------------------------------------
-def _quat_multiply(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw])
-
-
-def _quat_exp(phi):
-    """Unit quaternion (4,) of the rotation vector phi (3,) [rad] (as `quat.exp`)."""
-    angle = float(np.linalg.norm(phi))
-    if angle < 1e-12:
-        return np.array([1.0, *(0.5 * phi)])
-    return np.array([math.cos(angle / 2), *(math.sin(angle / 2) / angle * phi)])
-
-
-def _rotation_matrix(q):
-    """R (3, 3) world <- body of a unit quaternion q (4,) w-x-y-z (as `quat.to_matrix`)."""
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+_retract = jax.jit(state.retract)
+_body_vector = jax.jit(lambda q, v: quat.rotate(quat.conjugate(quat.normalize(q)), v))
 
 
 def measure(x, noise, rng: np.random.Generator):
-    """A noisy copy of x (15,) (numpy): `sim.measure`'s channels, noise (5,) standard
-    deviations of position [m], body rotation vector [rad], velocity [m/s], body rate
-    [rad/s] and leg [m]; the quaternion is renormalised. Channels with zero noise draw
-    nothing."""
-    y = np.array(x, float)
+    """A noisy copy of x (15,) (numpy): `sim.measure`'s channels and law, x (+) d with
+    d (14,) Gaussian of standard deviations noise (5,) = (position [m], body rotation
+    vector [rad], velocity [m/s], body rate [rad/s], leg [m]) drawn with the numpy
+    generator rng; the leg rate is exact. Zero noise returns x as it is."""
+    x = np.asarray(x, float)
     sigma_p, sigma_r, sigma_v, sigma_w, sigma_s = noise
-    if sigma_p > 0:
-        y[state.POSITION] += sigma_p * rng.standard_normal(3)
-    if sigma_r > 0:
-        q = _quat_multiply(y[state.QUATERNION], _quat_exp(sigma_r * rng.standard_normal(3)))
-        y[state.QUATERNION] = q / np.linalg.norm(q)
-    if sigma_s > 0:
-        y[state.LEG] += sigma_s * rng.standard_normal()
-    if sigma_v > 0:
-        y[state.VELOCITY] += sigma_v * rng.standard_normal(3)
-    if sigma_w > 0:
-        y[state.BODY_RATE] += sigma_w * rng.standard_normal(3)
-    return y
+    if not any((sigma_p, sigma_r, sigma_v, sigma_w, sigma_s)):
+        return x.copy()
+    sigma = state.tangent(position=sigma_p, rotation=sigma_r, leg=sigma_s,
+                          velocity=sigma_v, body_rate=sigma_w)
+    return np.asarray(_retract(x, sigma * rng.standard_normal(state.NDX)))
 
 
 class _Stream:
@@ -444,6 +416,8 @@ class Emulator:
         self._physics(self._init_pstate(), np.zeros(2), np.zeros(4),
                       np.full(2, protocol.PWM_CENTER), np.zeros(4), False)
         jax.block_until_ready(self._land_jit(jnp.asarray(self.x0), jnp.zeros(2, self.dtype)))
+        measure(self.x0, (1e-3,) * 5, np.random.default_rng(0))  # the noise's retract
+        _body_vector(self.x0[state.QUATERNION], np.zeros(3, self.dtype))  # the IMU's
         self.px4 = connect(config.px4_url, protocol.PX4_COMPONENT)
         self.mocap = connect(config.mocap_url, protocol.MOCAP_COMPONENT)
         self._reset()
@@ -693,9 +667,8 @@ class Emulator:
         base's world acceleration over the last plant step."""
         a = (self.x[state.VELOCITY] - self.v_previous) / self.config.plant_dt
         a[2] += self.params.gravity
-        R = _rotation_matrix(self.x[state.QUATERNION] / np.linalg.norm(
-            self.x[state.QUATERNION]))
-        return protocol.vector_to_mavlink(R.T @ a)
+        return protocol.vector_to_mavlink(
+            np.asarray(_body_vector(self.x[state.QUATERNION], a)))
 
     def _odometry(self, t: float, usec: int):
         c = self.config
