@@ -99,6 +99,14 @@ def from_axis_angle(axis, angle):
     return exp(axis / jnp.linalg.norm(axis) * angle)
 
 
+def heading(q):
+    """The upright attitude (4,) that keeps q's heading: the rotation about world z by
+    q's yaw (ZYX Euler), w-x-y-z world <- body."""
+    yaw = jnp.arctan2(2.0 * (q[0] * q[3] + q[1] * q[2]), 1.0 - 2.0 * (q[2] ** 2 + q[3] ** 2))
+    zero = jnp.zeros_like(yaw)
+    return jnp.stack([jnp.cos(yaw / 2), zero, zero, jnp.sin(yaw / 2)])
+
+
 def tilt(q):
     """Angle [rad] between the body z axis and world z (the robot's lean)."""
     zz = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)

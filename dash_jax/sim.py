@@ -476,35 +476,50 @@ def simulate(controller: mpc.Controller, task: task_lib.Task, pl: Plant, x0, dur
                             np.asarray(times))
 
 
+def traces(params, task: task_lib.Task, X, t):
+    """The per-step traces of a run that a `SimResult` carries besides the states:
+    energy [T] [J] and keep-out g [T, 2K] of X [T, 15] with `params`, the task's reference
+    position and velocity [T, 3] at the times t [T] [s]. Jittable."""
+    energy = jax.vmap(lambda x: dynamics.mechanical_energy(params, *state.split(x)))(X)
+    g = jax.vmap(lambda x: task_lib.keep_out(params, task.obstacles, x))(X)
+    p, v = jax.vmap(lambda tt: task_lib.reference_position(task.reference, tt))(t)
+    return energy, g, p, v
+
+
+def obstacle_zones(obstacles: task_lib.Obstacles) -> np.ndarray:
+    """(K, 7) [cx, cy, cz, radius, hx, hy, hz] of the active keep-out zones (host)."""
+    zones = np.concatenate([np.asarray(obstacles.center),
+                            np.asarray(obstacles.radius)[:, None],
+                            np.asarray(obstacles.half_size)], axis=1)
+    return zones[np.asarray(obstacles.active) > 0]
+
+
 def result_from_logs(stack: TickLog, task: task_lib.Task, pl: Plant, config: SimConfig,
                      mpc_dt: float, solve_time=None) -> SimResult:
     """A `SimResult` from tick logs stacked over M ticks (host side)."""
     stack = jax.tree.map(np.asarray, stack)
     X = stack.X.reshape(-1, state.NX)
     t = (np.arange(X.shape[0]) + 1) * config.plant_dt
-    energy = np.asarray(jax.vmap(lambda x: dynamics.mechanical_energy(
-        pl.params, *state.split(x)))(X))
-    ref = jax.vmap(lambda tt: task_lib.reference_position(task.reference, tt))(jnp.asarray(t))
-    obs = np.concatenate([np.asarray(task.obstacles.center),
-                          np.asarray(task.obstacles.radius)[:, None],
-                          np.asarray(task.obstacles.half_size)], axis=1)
-    obs = obs[np.asarray(task.obstacles.active) > 0]
+    energy, _, ref_p, ref_v = jax.device_get(traces(pl.params, task, jnp.asarray(X),
+                                                    jnp.asarray(t)))
     ticks = stack.status.shape[0]
     return SimResult(
         t=t, X=X, thrust=stack.thrust.reshape(-1), vanes=stack.vanes.reshape(-1, 4),
         mode=stack.mode.reshape(-1), step_status=stack.step_status.reshape(-1),
         body_clearance=stack.body_clearance.reshape(-1),
-        energy=energy, reference=np.asarray(ref[0]),
-        reference_velocity=np.asarray(ref[1]), status=stack.status,
+        energy=np.asarray(energy), reference=np.asarray(ref_p),
+        reference_velocity=np.asarray(ref_v), status=stack.status,
         solver_status=stack.solver_status, iterations=stack.iterations, cost=stack.cost,
         solve_time=np.full(ticks, np.nan) if solve_time is None else solve_time,
         predicted_contact=stack.predicted_contact,
-        keep_out=stack.keep_out.reshape(X.shape[0], -1), obstacles=obs,
+        keep_out=stack.keep_out.reshape(X.shape[0], -1),
+        obstacles=obstacle_zones(task.obstacles),
         thrust_min=float(pl.params.thrust_min), plant_dt=config.plant_dt, mpc_dt=mpc_dt)
 
 
 __all__ = ["SimConfig", "Conditions", "check_conditions", "Actuators", "Carry", "TickLog",
            "SimResult", "simulate", "result_from_logs", "make_tick", "make_run",
            "make_host_tick", "initial_carry", "prepare", "measure", "actuate", "control",
+           "traces", "obstacle_zones",
            "actuate_measured",
            "MOTOR_TIME_CONSTANT", "SERVO_RATE", "NOISE_CHANNELS"]

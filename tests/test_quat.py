@@ -59,3 +59,14 @@ def test_difference_retract_inverse():
 def test_tilt():
     q = quat.from_axis_angle(jnp.array([1.0, 0.0, 0.0]), 0.3)
     np.testing.assert_allclose(quat.tilt(q), 0.3, atol=1e-12)
+
+
+def test_heading_keeps_the_yaw_and_drops_the_tilt():
+    # R = Rz(yaw) Ry(pitch) Rx(roll): its ZYX yaw is 0.7 exactly
+    yaw = quat.from_axis_angle(jnp.array([0.0, 0.0, 1.0]), 0.7)
+    pitch = quat.from_axis_angle(jnp.array([0.0, 1.0, 0.0]), 0.2)
+    roll = quat.from_axis_angle(jnp.array([1.0, 0.0, 0.0]), -0.3)
+    tilted = quat.multiply(yaw, quat.multiply(pitch, roll))
+    h = quat.heading(tilted)
+    np.testing.assert_allclose(np.asarray(h), np.asarray(yaw), atol=1e-12)
+    assert float(quat.tilt(h)) < 1e-12

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dash_jax import dynamics, plants, sim, state
+from dash_jax import plants, sim, state
 from dash_jax import task as task_lib
 
 CONTACT_LEG = 2e-3  # [m] leg compression above which the foot counts as on the ground
@@ -144,18 +144,10 @@ def to_result(log: DeployLog, task: task_lib.Task, mpc_dt: float) -> sim.SimResu
     safe = np.where(np.all(np.isfinite(X), axis=1, keepdims=True), X,
                     np.asarray(state.make_state()))
     Xj = jnp.asarray(safe)
-    energy = np.asarray(jax.vmap(lambda x: dynamics.mechanical_energy(
-        params, *state.split(x)))(Xj))
     clearance = np.asarray(jax.vmap(lambda x: plants.body_clearance(
         params, task.terrain, x))(Xj))
-    keep_out = np.asarray(jax.vmap(lambda x: task_lib.keep_out(
-        params, task.obstacles, x))(Xj))
-    ref = jax.vmap(lambda tt: task_lib.reference_position(task.reference, tt))(
-        jnp.asarray(t))
-    obs = np.concatenate([np.asarray(task.obstacles.center),
-                          np.asarray(task.obstacles.radius)[:, None],
-                          np.asarray(task.obstacles.half_size)], axis=1)
-    obs = obs[np.asarray(task.obstacles.active) > 0]
+    energy, keep_out, ref_p, ref_v = jax.device_get(sim.traces(params, task, Xj,
+                                                               jnp.asarray(t)))
     armed_ticks = ticks["t"] >= 0 if ticks else np.zeros(0, bool)
 
     def tick(name, dtype=float):
@@ -167,13 +159,15 @@ def to_result(log: DeployLog, task: task_lib.Task, mpc_dt: float) -> sim.SimResu
         t=t, X=X, thrust=att["thrust"][keep], vanes=np.asarray(att["vanes"][keep], float),
         mode=(state.leg(X) > CONTACT_LEG).astype(np.int32),
         step_status=np.zeros(X.shape[0], np.int32), body_clearance=clearance,
-        energy=energy, reference=np.asarray(ref[0]), reference_velocity=np.asarray(ref[1]),
+        energy=np.asarray(energy), reference=np.asarray(ref_p),
+        reference_velocity=np.asarray(ref_v),
         status=tick("status", np.int32), solver_status=tick("solver_status", np.int32),
         iterations=tick("iterations"), cost=tick("cost"),
         solve_time=tick("solve_ms") * 1e-3,
         predicted_contact=(np.asarray(ticks["predicted_contact"][armed_ticks], bool)
                            if ticks else np.zeros((0, 1), bool)),
-        keep_out=keep_out, obstacles=obs, thrust_min=float(params.thrust_min),
+        keep_out=np.asarray(keep_out), obstacles=sim.obstacle_zones(task.obstacles),
+        thrust_min=float(params.thrust_min),
         plant_dt=dt, mpc_dt=mpc_dt)
 
 

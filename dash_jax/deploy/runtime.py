@@ -222,13 +222,6 @@ def _hover_thrust(params: DashParams, accel: float) -> float:
                          params.thrust_max))
 
 
-def _upright(q) -> np.ndarray:
-    """The upright attitude (4,) with the yaw of q (w-x-y-z, world <- body)."""
-    q = np.asarray(q, float)
-    yaw = np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-
-
 class CommandSlot(NamedTuple):
     """What the MPC thread publishes: the command's parts (numpy), its tick number, the
     receipt time of the newest state packet it was computed from, the tick's time t [s
@@ -259,6 +252,8 @@ class Deploy:
         from dash_jax import mpc
 
         self.controller = mpc.Controller(config.mpc_config)
+        # the controller's gentle descent (Controller.fallback_controls) [N]
+        self.fallback_thrust = float(self.controller.fallback_controls(self.params)[0, 0])
         self.meas = Measurements()
         self.stop_event = threading.Event()
         self.sigint = threading.Event()
@@ -336,10 +331,12 @@ class Deploy:
             return state.make_state(p, q, s, v, w, s_dot, dtype=p.dtype)
 
         self._inner, self._assemble = inner, assemble
+        self._heading = jax.jit(quat.heading)
         d = self.dtype
         z3, q0 = np.zeros(3, d), np.array([1.0, 0, 0, 0], d)
         inner(d(0.0), np.zeros(4, d), q0, z3, q0, z3, d(0.0))
         assemble(z3, q0, z3, z3, d(0.0), d(0.0), False)
+        self._heading(q0)
 
     def assemble(self, snap) -> Assembled:
         """The state from the newest measurements (module docstring); x None while a part
@@ -492,14 +489,14 @@ class Deploy:
     def _setpoint(self, now, snap, a: Assembled):
         """(thrust [N], vanes (4,), attitude target q (4,), omega (3,)) of the phase."""
         params = self.params
-        fallback = _hover_thrust(params, -self.controller.config.fallback_descent)
-        q_now = snap["q"] if snap["q"] is not None else np.array([1.0, 0, 0, 0])
-        upright = (fallback, np.zeros(4), _upright(q_now), np.zeros(3))
-        if self.phase == Phase.NOMINAL:
+        if self.phase == Phase.NOMINAL and self.command is not None:
             c = self.command
-            if c is None:  # armed, the first tick not done: hover
-                return _hover_thrust(params, 0.0), np.zeros(4), _upright(q_now), np.zeros(3)
             return c.thrust, c.vanes, c.orientation, c.angular_velocity
+        q_now = snap["q"] if snap["q"] is not None else np.array([1.0, 0, 0, 0])
+        level = np.asarray(self._heading(np.asarray(q_now, self.dtype)))  # keep the yaw
+        upright = (self.fallback_thrust, np.zeros(4), level, np.zeros(3))
+        if self.phase == Phase.NOMINAL:  # armed, the first tick not done: hover
+            return _hover_thrust(params, 0.0), np.zeros(4), level, np.zeros(3)
         if self.phase == Phase.FALLBACK and self.command is not None:
             # the controller's fallback: the last plan, knot by knot, while it lasts
             c = self.command
@@ -568,7 +565,7 @@ class Deploy:
             if not (np.all(np.isfinite(pwm)) and np.all(np.isfinite(vanes))):
                 # never send it: the fallback thrust with centred vanes instead
                 self.counters["nonfinite_replaced"] += 1
-                fb = _hover_thrust(self.params, -self.controller.config.fallback_descent)
+                fb = self.fallback_thrust
                 speed = float(actuation.motor_speed_for_thrust(self.params, fb))
                 pwm = np.asarray(actuation.esc_pwm(self.params, np.array([speed, speed])))
                 vanes, new_estimate, thrust_sent = np.zeros(4), speed, fb

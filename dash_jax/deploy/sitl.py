@@ -125,7 +125,6 @@ import numpy as np
 from pymavlink import mavutil
 
 from dash_jax import actuation, attitude, dynamics, mpc, plants, quat, scenarios, sim, state
-from dash_jax import task as task_lib
 from dash_jax.contact import StepStatus
 from dash_jax.deploy import protocol
 from dash_jax.params import DashParams
@@ -297,17 +296,13 @@ def land_command(params: DashParams, gains: attitude.AttitudeGains, x, speeds):
     Thrust T = m (g + LAND_VELOCITY_GAIN (-LAND_SPEED - v_z)) / max(R_zz, 0.5), through
     `actuation.motor_command` (clipped to [T_min, T_max]); vanes from
     `attitude.vane_angles` at the thrust the rotors make now towards the upright
-    orientation with the current yaw (the twist of q about world z; identity when q is
-    near a half turn about a horizontal axis)."""
+    orientation with the current yaw (`quat.heading`)."""
     q = quat.normalize(state.quaternion(x))
     upright = jnp.maximum(quat.to_matrix(q)[2, 2], LAND_MIN_UPRIGHT)
     vz = state.velocity(x)[2]
     thrust = params.total_mass * (params.gravity + LAND_VELOCITY_GAIN * (-LAND_SPEED - vz))
     motors = actuation.motor_command(params, thrust / upright)
-    twist = jnp.stack([q[0], 0.0 * q[0], 0.0 * q[0], q[3]])
-    norm = jnp.linalg.norm(twist)
-    identity = jnp.zeros_like(q).at[0].set(1.0)
-    q_desired = jnp.where(norm > 1e-6, twist / jnp.maximum(norm, 1e-6), identity)
+    q_desired = quat.heading(q)
     thrust_now = jnp.maximum(actuation.propeller_thrust(params, speeds), params.thrust_min)
     vanes = attitude.vane_angles(params, thrust_now, q, state.body_rate(x), q_desired,
                                  jnp.zeros(3, q.dtype), gains)
@@ -319,14 +314,6 @@ def airborne(params: DashParams, terrain, x) -> bool:
     terrain (host side)."""
     foot = dynamics.foot_position(params, jnp.asarray(x)[:state.NQ])
     return bool(signed_distance(terrain, foot)[0] > AIRBORNE_CLEARANCE)
-
-
-def _result_traces(params: DashParams, task: task_lib.Task, X, t):
-    """energy [T] [J], keep-out g [T, 2K], reference position and velocity [T, 3]."""
-    energy = jax.vmap(lambda x: dynamics.mechanical_energy(params, *state.split(x)))(X)
-    g = jax.vmap(lambda x: task_lib.keep_out(params, task.obstacles, x))(X)
-    p, v = jax.vmap(lambda tt: task_lib.reference_position(task.reference, tt))(t)
-    return energy, g, p, v
 
 
 # ---- host-side helpers ------------------------------------------------------------------
@@ -410,8 +397,7 @@ class Emulator:
         else:
             self._actuate_jit = jax.jit(actuate)
         self._land_jit = jax.jit(lambda x, speeds: land_command(params, self.gains, x, speeds))
-        self._traces_jit = jax.jit(lambda X, t: _result_traces(params, self.scenario.task,
-                                                               X, t))
+        self._traces_jit = jax.jit(lambda X, t: sim.traces(params, self.scenario.task, X, t))
         # compile (and for MuJoCo load the model) now, not in the first real-time step
         self._physics(self._init_pstate(), np.zeros(2), np.zeros(4),
                       np.full(2, protocol.PWM_CENTER), np.zeros(4), False)
@@ -803,9 +789,6 @@ class Emulator:
         t = (np.arange(X.shape[0]) + 1) * c.plant_dt
         energy, g, ref, ref_v = jax.device_get(self._traces_jit(jnp.asarray(X, self.dtype),
                                                                 jnp.asarray(t, self.dtype)))
-        obs = task.obstacles
-        zones = np.concatenate([np.asarray(obs.center), np.asarray(obs.radius)[:, None],
-                                np.asarray(obs.half_size)], axis=1)
         horizon = mpc.MPCConfig().horizon
         return sim.SimResult(
             t=t, X=X, thrust=np.asarray(self.trace["thrust"][i0:]),
@@ -819,7 +802,7 @@ class Emulator:
             iterations=np.full(1, np.nan), cost=np.zeros(0),
             solve_time=np.full(1, np.nan),
             predicted_contact=np.zeros((0, horizon + 1), np.int32),
-            keep_out=np.asarray(g, float), obstacles=zones[np.asarray(obs.active) > 0],
+            keep_out=np.asarray(g, float), obstacles=sim.obstacle_zones(task.obstacles),
             thrust_min=float(self.params.thrust_min), plant_dt=c.plant_dt,
             mpc_dt=mpc.MPCConfig().dt)
 
