@@ -90,9 +90,9 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
     import jax
     import numpy as np
 
-    from dash_jax import DashParams, mpc, plants, scenarios, sim
+    from dash_jax import mpc, plants, scenarios, sim
 
-    params = DashParams.default().validate() if params is None else params
+    params = model_params(args) if params is None else params
     scenario = scenarios.SCENARIOS[name](params, **scenario_kwargs(args, name, duration))
     pushes = [(p[0], p[1:]) for p in (args.push or [])]
     plant = plants.plant(plant_params(args, params), scenario.plant.terrain, pushes)
@@ -206,8 +206,21 @@ def scenario_kwargs(args, name, duration=None) -> dict:
     return kwargs
 
 
+def model_params(args):
+    """The controller's model: --params FILE (`DashParams.load`, e.g. `dash-jax identify`'s
+    params.json), else the nominal robot."""
+    from dash_jax import DashParams
+
+    return DashParams.load(args.params) if args.params else DashParams.default().validate()
+
+
 def plant_params(args, params):
-    """The plant's parameters: the controller's, with the command line's model errors."""
+    """The plant's parameters: --plant-params FILE, else the controller's, with the
+    command line's model errors."""
+    from dash_jax import DashParams
+
+    if args.plant_params:
+        params = DashParams.load(args.plant_params)
 
     scale = {"body_mass": args.plant_mass_scale, "leg_mass": args.plant_mass_scale,
              "spring_stiffness": args.plant_spring_scale,
@@ -287,6 +300,12 @@ def _add_sim_options(p, default_duration):
                         "constant with --actuator-dynamics and in montecarlo, else off)")
     p.add_argument("--servo-rate", type=float, default=None,
                    help="vane servo rate limit [rad/s] (with --actuator-dynamics)")
+    p.add_argument("--params", default=None, metavar="FILE",
+                   help="the controller's model: a parameter file (dash-jax identify's "
+                        "params.json; default: the nominal robot)")
+    p.add_argument("--plant-params", default=None, metavar="FILE",
+                   help="the plant's parameters before the --plant-* errors (default: "
+                        "the controller's)")
     p.add_argument("--plant-mass-scale", type=float, default=1.0,
                    help="plant mass / model mass")
     p.add_argument("--plant-spring-scale", type=float, default=1.0,
@@ -372,8 +391,10 @@ def _montecarlo(args) -> int:
             if done == total:
                 bar.close()
 
+    model = model_params(args)
     rep = montecarlo.run(args.scenario, args.trials, args.seed, args.duration, config,
-                         controller, dist, args.batch, out, progress)
+                         controller, dist, args.batch, out, progress, params=model,
+                         plant_params=plant_params(args, model))
     path = montecarlo.write_report(rep, out)
     lo, hi = rep["success_ci95"]
     clo, chi = rep["crash_ci95"]
@@ -399,14 +420,15 @@ def _replay(args, out) -> int:
     """Rerun one Monte Carlo trial by its seed, with the scenario's summary and plots."""
     import json
 
-    from dash_jax import DashParams, montecarlo, plots, scenarios, sim
+    from dash_jax import montecarlo, plots, scenarios, sim
 
     dist = (montecarlo.Distributions.nominal() if args.nominal
             else montecarlo.Distributions())
     duration = args.duration or montecarlo.default_duration(args.scenario, dist)
     trial = montecarlo.draw(args.replay, args.scenario, duration, dist)
-    sc, pl, cond, x0 = montecarlo.build(trial, args.scenario, duration,
-                                        DashParams.default())
+    model = model_params(args)
+    sc, pl, cond, x0 = montecarlo.build(trial, args.scenario, duration, model,
+                                        plant_params=plant_params(args, model))
     print(f"replay {args.scenario} seed {args.replay}: {json.dumps(trial.factors)}")
     controller = _montecarlo_controller(args, dist)
     config = _montecarlo_config(args)
@@ -473,6 +495,82 @@ def _replay_log(args) -> int:
     return 0 if all(c["passed"] for c in summary["checks"].values()) else 1
 
 
+def _identify(args) -> int:
+    """Trajectory identification of logs: fitted parameters, report, plots."""
+    import json
+
+    import numpy as np
+    from tqdm import tqdm
+
+    from dash_jax import DashParams, plots, sysid
+
+    _setup(args)
+    params = DashParams.load(args.params) if args.params else DashParams.default()
+    logs = sysid.load_trajectory_logs(args.logs)
+    names = tuple(args.names) if args.names else sysid.default_names(logs)
+    samples = sum(lg.X.shape[0] for lg in logs)
+    print(f"identify: {len(logs)} log(s), {samples} samples at {logs[0].dt * 1e3:g} ms "
+          f"({samples * logs[0].dt:.1f} s); fitting {', '.join(names)}")
+    before = sysid.prediction_error(params, logs, args.horizon)
+    bar = None if args.quiet else tqdm(total=args.iterations, desc="identify",
+                                       unit="iter", file=sys.stderr)
+
+    def progress(i, cost):
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(cost=f"{cost:.4g}", refresh=False)
+
+    priors = {}
+    for text in args.prior or []:
+        name, _, value = text.partition("=")
+        try:
+            priors[name] = float(value)
+        except ValueError:
+            raise SystemExit(f"identify: --prior takes NAME=SIGMA, got {text!r}") from None
+    fit = sysid.fit_trajectory(params, logs, names, args.window, args.iterations,
+                               prior_sigma=priors, progress=progress)
+    if bar is not None:
+        bar.close()
+    after = sysid.prediction_error(fit.params, logs, args.horizon, fit.motor_time_constant)
+    os.makedirs(args.out, exist_ok=True)
+    params_path = os.path.join(args.out, "params.json")
+    fit.save(params_path, logs=list(args.logs))
+    rows = []
+    print(f"{'parameter':22s} {'start':>12s} {'fitted':>12s} {'1 sigma':>10s}")
+    for nm in names:
+        start = sysid.start_value(params, nm)
+        rows.append({"name": nm, "start": start, "fitted": fit.values[nm],
+                     "sigma": fit.sigma[nm]})
+        print(f"{nm:22s} {start:12.5g} {fit.values[nm]:12.5g} {fit.sigma[nm]:10.3g}")
+    for i, a in enumerate(names):
+        for j in range(i + 1, len(names)):
+            if abs(fit.correlation[i, j]) > 0.9:
+                print(f"  {a} and {names[j]} are correlated ({fit.correlation[i, j]:+.2f}):"
+                      " the logs inform a combination of them (sysid.PRIOR_SIGMA)")
+    report = {"logs": list(args.logs), "names": list(names), "table": rows,
+              "priors": priors, "correlation": fit.correlation.tolist(),
+              "window_steps": args.window, "windows": fit.windows,
+              "cost_history": fit.cost_history.tolist(),
+              "prediction_horizon_s": before["horizon_s"],
+              "prediction_before": before["median"], "prediction_after": after["median"],
+              "params_file": params_path}
+    with open(os.path.join(args.out, "identify.json"), "w") as f:
+        json.dump(report, f, indent=1)
+    print(f"prediction error over {before['horizon_s']:.2f} s windows (median of "
+          f"{before['windows']}): position {before['median']['position_rms'] * 1e3:.1f} -> "
+          f"{after['median']['position_rms'] * 1e3:.1f} mm, velocity "
+          f"{before['median']['velocity_rms']:.3f} -> {after['median']['velocity_rms']:.3f}"
+          f" m/s, tilt {np.degrees(before['median']['tilt_rms']):.2f} -> "
+          f"{np.degrees(after['median']['tilt_rms']):.2f} deg")
+    if not args.no_plots:
+        path = plots.prediction_error_figure(before, after,
+                                             os.path.join(args.out, "prediction_error.png"))
+        print(f"plot saved to {path}")
+    print(f"parameters saved to {params_path} (DashParams.load; --params of the other "
+          "commands)")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="dash-jax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -520,6 +618,32 @@ def main(argv=None) -> int:
     p.add_argument("--float32", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--cache", default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=_replay_log)
+    p = sub.add_parser("identify", help="fit the model's physical parameters to hop and "
+                       "flight logs through the contact model")
+    p.add_argument("logs", nargs="+", metavar="LOG",
+                   help="simulation results (.npz) or deploy logs (.jsonl), one rate")
+    p.add_argument("--out", default="results/identify", help="output folder")
+    p.add_argument("--params", default=None,
+                   help="the model to start from (a parameter file; default: nominal)")
+    p.add_argument("--names", nargs="+", default=None,
+                   help="parameters to fit (default: sysid.default_names)")
+    from dash_jax import sysid
+
+    p.add_argument("--prior", action="append", metavar="NAME=SIGMA",
+                   help="a tighter prior on a fitted parameter, sigma in the fit's units "
+                        "(log scale: 0.005 is 0.5 %%), for one measured apart: "
+                        "mass_scale=0.005 for a weighed robot")
+    p.add_argument("--window", type=int, default=sysid.WINDOW_STEPS,
+                   help="window length [samples]")
+    p.add_argument("--iterations", type=int, default=sysid.ITERATIONS,
+                   help="Levenberg-Marquardt iterations")
+    p.add_argument("--horizon", type=float, default=sysid.PREDICTION_HORIZON,
+                   help="prediction-error window of the report [s]")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--float32", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--cache", default=None, help=argparse.SUPPRESS)
+    p.set_defaults(func=_identify)
     p = sub.add_parser("flight", help="free flight under an allocated thrust and moment")
     p.add_argument("--thrust-ratio", type=float, default=1.05)
     p.add_argument("--duration", type=float, default=2.0)

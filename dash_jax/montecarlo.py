@@ -14,7 +14,9 @@ Each trial draws, from its own seed (`Trial.seed`, so any trial can be replayed 
   the commanded speed, so every trial can reach it, and the traverse trials last
   `traverse_duration(dist)`, long enough to cross the longest strip at the slowest
   speed and hop `scenarios.TRAVERSE_HOPS` times after it.
-The controller keeps the nominal parameters (`DashParams.default()`).
+The controller keeps the nominal parameters (`DashParams.default()`) unless `run` is
+given others (`params`, an identified model, say), and the draws perturb the nominal
+robot unless `run` is given another (`plant_params`).
 
 A batch of trials is one jitted, vmapped program (`sim.make_run`); its leading axis is
 sharded over every local device with `jax.sharding` (one code path for one CPU, one GPU
@@ -160,14 +162,17 @@ def draw(seed: int, scenario: str, duration: float, dist: Distributions) -> Tria
     return Trial(int(seed), f)
 
 
-def build(trial: Trial, scenario: str, duration: float, params: DashParams, dtype=float):
+def build(trial: Trial, scenario: str, duration: float, params: DashParams, dtype=float,
+          plant_params: DashParams | None = None):
     """(Scenario, Plant, Conditions, x0) of a trial: the task keeps `params` (the
-    controller's model), the plant gets the drawn errors."""
+    controller's model), the plant gets the drawn errors on top of `plant_params`
+    (default `params`: a robot that differs from its model by the draws alone)."""
     f = trial.factors
     kwargs = {"duration": duration}
     kwargs.update({k: f[k] for k in ("speed", "obstacle_x", "strip_length") if k in f})
     sc = scenarios.SCENARIOS[scenario](params, **kwargs)
     m, i = f["mass_scale"], f["inertia_scale"]
+    params = params if plant_params is None else plant_params
     plant_params = dataclasses.replace(
         params, body_mass=params.body_mass * m, leg_mass=params.leg_mass * m,
         body_inertia=np.asarray(params.body_inertia) * m * i,
@@ -255,13 +260,16 @@ def evaluate(name: str, trial: Trial, sc, result: sim.SimResult) -> dict:
 def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         config: sim.SimConfig | None = None, controller: mpc.Controller | None = None,
         dist: Distributions | None = None, batch: int | None = None,
-        out_dir: str | None = None, progress=None, dtype=jnp.float64) -> dict:
+        out_dir: str | None = None, progress=None, dtype=jnp.float64,
+        params: DashParams | None = None, plant_params: DashParams | None = None) -> dict:
     """Run `trials` trials of scenario `name` with seeds seed .. seed + trials - 1.
 
     batch: trials per compiled batch (default: 4 per device on a CPU, see the module
     docstring, 256 per device otherwise); out_dir: the JSON report is rewritten there
     after every batch (partial results); progress(done, total): called after every
     batch. config: default `loop_config()`; controller: default `harness_controller(dist)`.
+    params: the controller's model (default `DashParams.default()`, e.g. identified
+    ones from `sysid`); plant_params: the robot the draws perturb (default params).
     Returns the report (`report`)."""
     if name not in scenarios.SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
@@ -272,7 +280,8 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     config = config or loop_config()
     duration = duration or default_duration(name, dist)
     ticks = int(round(duration / controller.config.dt))
-    params = DashParams.default().astype(dtype)
+    params = (DashParams.default() if params is None else params).astype(dtype)
+    plant_params = None if plant_params is None else plant_params.astype(dtype)
     ndev = len(jax.local_devices())
     cpu = jax.local_devices()[0].platform == "cpu"
     batch = batch or (4 if cpu else 256) * ndev
@@ -281,7 +290,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     for first in range(0, trials, batch):
         seeds = range(seed + first, seed + min(trials, first + batch))
         drawn = [draw(s, name, duration, dist) for s in seeds]
-        built = [build(t, name, duration, params, dtype) for t in drawn]
+        built = [build(t, name, duration, params, dtype, plant_params) for t in drawn]
         for _, _, cond, _ in built:
             sim.check_conditions(cond, config, controller.config.dt)
         pl = _stack([sim.prepare(config, b[1]) for b in built])

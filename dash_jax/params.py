@@ -244,6 +244,57 @@ class DashParams:
         """0.5 rho A c4: vane force per newton of propeller thrust per radian."""
         return 0.5 * self.air_density * self.vane_area * self.c4
 
+    # --- files ---------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """Every field as a JSON-ready value (floats and nested lists)."""
+        return {f.name: np.asarray(getattr(self, f.name), float).tolist()
+                for f in dataclasses.fields(self)}
+
+    @staticmethod
+    def from_dict(values: dict) -> DashParams:
+        """`DashParams.default()` with the fields named in `values` replaced, validated.
+        An unknown name or a value of the wrong shape raises ValueError: a parameter file
+        from another version must not load silently."""
+        base = DashParams.default()
+        known = {f.name for f in dataclasses.fields(base)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown DashParams fields {unknown}; known: {sorted(known)}")
+        changes = {}
+        for name, value in values.items():
+            array = np.asarray(value, float)
+            shape = np.shape(getattr(base, name))
+            if array.shape != shape:
+                raise ValueError(f"DashParams.{name} must have shape {shape}, got "
+                                 f"{array.shape}")
+            changes[name] = array if shape else float(array)
+        return dataclasses.replace(base, **changes).validate()
+
+    def save(self, path: str, **extra) -> None:
+        """Write a JSON file {"params": every field, **extra} (extra: JSON-ready notes,
+        e.g. the identification's uncertainties) that `DashParams.load` reads."""
+        import json
+
+        with open(path, "w") as f:
+            json.dump({"params": self.to_dict(), **extra}, f, indent=1)
+
+    @staticmethod
+    def load(path: str) -> DashParams:
+        """The parameters of a JSON file: {"params": {field: value}} (as `save` and
+        `dash-jax identify` write it) or a flat {field: value}; fields it does not name
+        keep their defaults (`from_dict`)."""
+        import json
+
+        with open(path) as f:
+            data = json.load(f)
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: a parameter file holds a JSON object")
+        values = data["params"] if isinstance(data.get("params"), dict) else data
+        try:
+            return DashParams.from_dict(values)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
+
     def astype(self, dtype) -> DashParams:
         """Every leaf cast to `dtype` (e.g. float32 for GPU batches)."""
         return jax.tree_util.tree_map(lambda a: np.asarray(a, dtype=dtype), self)

@@ -164,6 +164,27 @@ def montecarlo_figure(rep, path, bins: int = 5):
     return _save(fig, path)
 
 
+def prediction_error_figure(before: dict, after: dict, path):
+    """Open-loop prediction error per window (`sysid.prediction_error`) of the model
+    before and after identification: position [mm], velocity [m/s] and tilt [deg] as
+    sorted curves (each window's RMS, best to worst), medians in the legend."""
+    fig, axes = _subplots(3, figsize=(8, 7), sharex=True)
+    panels = (("position_rms", 1e3, "position [mm]"), ("velocity_rms", 1.0,
+              "velocity [m/s]"), ("tilt_rms", np.degrees(1.0), "tilt [deg]"))
+    for ax, (key, scale, label) in zip(axes, panels, strict=True):
+        for name, data, style in (("before", before, "C3"), ("after", after, "C0")):
+            values = np.sort(np.asarray(data[key])) * scale
+            ax.plot(np.arange(values.size), values, color=style,
+                    label=f"{name}: median {np.median(values):.3g}")
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+        ax.legend(loc="upper left")
+    axes[0].set_title(f"open-loop prediction error over {before['horizon_s']:.2f} s "
+                      f"windows ({before['windows']} windows, sorted)")
+    axes[-1].set_xlabel("window (sorted by error)")
+    return _save(fig, path)
+
+
 def _cumulative_effort(result):
     return metrics.cumulative_effort(result.thrust, result.thrust_min, result.plant_dt)
 

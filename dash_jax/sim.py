@@ -165,11 +165,13 @@ def check_conditions(cond: Conditions, config: SimConfig, mpc_dt: float | None =
 class Actuators(NamedTuple):
     """What the actuators are doing: motor_speed [rad/s] (equal speeds) and vanes (4,)
     [rad] (servo positions); speed_estimate [rad/s]: the inner loop's model of the
-    rotor speed (`actuation.speed_lead`)."""
+    rotor speed (`actuation.speed_lead`); speed_command [rad/s]: the speed the inner
+    loop last sent to the ESCs (what a robot's log records; None before the first)."""
 
     motor_speed: jnp.ndarray
     vanes: jnp.ndarray
     speed_estimate: jnp.ndarray
+    speed_command: jnp.ndarray = None
 
 
 class Carry(NamedTuple):
@@ -185,7 +187,8 @@ class TickLog(NamedTuple):
     """One tick: plant trajectory X [n, 15] after each substep, thrust [n] (produced by
     the plant's rotors), vanes [n, 4] (servo positions), mode [n] (foot contact), step
     status [n], body clearance [n] [m] (plant.PlantStep); controller status, solver
-    status, iterations, cost, predicted contact [N+1]; keep-out g [n, 2K] of the plant."""
+    status, iterations, cost, predicted contact [N+1]; keep-out g [n, 2K] of the plant;
+    speed_command [n] [rad/s] (the inner loop's rotor speed command)."""
 
     X: jnp.ndarray
     thrust: jnp.ndarray
@@ -199,6 +202,7 @@ class TickLog(NamedTuple):
     cost: jnp.ndarray
     predicted_contact: jnp.ndarray
     keep_out: jnp.ndarray
+    speed_command: jnp.ndarray
 
 
 def measure(x, key, noise):
@@ -235,7 +239,8 @@ def actuate(task: task_lib.Task, pl: Plant, cond: Conditions, act: Actuators,
     step = jnp.clip(target - act.vanes, -cond.servo_rate * dt, cond.servo_rate * dt)
     vanes = act.vanes + step
     thrust = actuation.propeller_thrust(pl.params, jnp.stack([speed, speed]))
-    return jnp.concatenate([thrust[None], vanes]), Actuators(speed, vanes, estimate)
+    return jnp.concatenate([thrust[None], vanes]), Actuators(speed, vanes, estimate,
+                                                             speed_cmd)
 
 
 def _delayed(history, cond: Conditions, config: SimConfig):
@@ -281,7 +286,7 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
         x_next = kind.observe(pstate)
         history = jnp.concatenate([x_next[None], history[:-1]], axis=0)
         return (pstate, history, act, key), (x_next, u[0], u[1:], out.mode, out.status,
-                                              out.body_clearance)
+                                              out.body_clearance, act.speed_command)
 
     def tick(pl: Plant, task: task_lib.Task, cond: Conditions, carry: Carry, t):
         command, cstate, info, key, inner = control(controller, config, task, cond,
@@ -292,13 +297,13 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
         cmds = jax.tree.map(lambda old, new: jnp.where(
             hold.reshape((n,) + (1,) * old.ndim), old[None], new[None]), carry.command,
             command)
-        (pstate, history, act, _), (X, thrust, vanes, mode, sstat, clear) = jax.lax.scan(
-            lambda c, inp: substep(pl, task, cond, c, inp),
-            (carry.plant, carry.history, carry.actuators, inner), (cmds, times))
+        (pstate, history, act, _), (X, thrust, vanes, mode, sstat, clear, speed) = \
+            jax.lax.scan(lambda c, inp: substep(pl, task, cond, c, inp),
+                         (carry.plant, carry.history, carry.actuators, inner), (cmds, times))
         # the plant's clearance: its own geometry (parameters), the task's obstacles
         g = jax.vmap(lambda xk: task_lib.keep_out(pl.params, task.obstacles, xk))(X)
         log = TickLog(X, thrust, vanes, mode, sstat, clear, info.status, info.solver_status,
-                      info.iterations, info.cost, info.contact, g)
+                      info.iterations, info.cost, info.contact, g, speed)
         return Carry(pstate, history, act, cstate, command, key), log
 
     return tick
@@ -332,12 +337,13 @@ def make_host_tick(controller: mpc.Controller, config: SimConfig):
             x_next = np.asarray(kind.observe(pstate))
             history = np.concatenate([x_next[None], history[:-1]], axis=0)
             rows.append((x_next, float(u[0]), np.asarray(u[1:]), int(out.mode),
-                         int(out.status), float(out.body_clearance)))
-        X, thrust, vanes, mode, sstat, clear = (np.asarray(c) for c in zip(*rows,
-                                                                          strict=True))
+                         int(out.status), float(out.body_clearance),
+                         float(act.speed_command)))
+        X, thrust, vanes, mode, sstat, clear, speed = (np.asarray(c) for c in zip(
+            *rows, strict=True))
         log = TickLog(X, thrust, vanes, mode, sstat, clear, info.status, info.solver_status,
                       info.iterations, info.cost, info.contact,
-                      keep_out(pl.params, task.obstacles, jnp.asarray(X)))
+                      keep_out(pl.params, task.obstacles, jnp.asarray(X)), speed)
         return Carry(pstate, jnp.asarray(history), act, cstate, command, key), log
 
     return tick
@@ -358,7 +364,7 @@ def initial_carry(controller: mpc.Controller, config: SimConfig, task: task_lib.
     cstate = controller.init(task, x0)
     command = controller.command(task.params, cstate.X, cstate.U)
     act = Actuators(command.motor_speeds[0], command.vane_angles,
-                    command.motor_speeds[0])
+                    command.motor_speeds[0], command.motor_speeds[0])
     history = jnp.tile(x0[None], (config.delay_steps() + 1, 1))
     key = seed if not isinstance(seed, int) else jax.random.PRNGKey(seed)
     return Carry(config.plant_kind.init(pl, x0), history, act, cstate, command, key)
@@ -387,7 +393,9 @@ class SimResult:
     arrays [M]: status, solver_status, iterations, cost, solve_time [s] (wall, per
     tick; NaN for a batched run), predicted_contact [M, N+1] (the plan's contact at
     each knot); keep_out [T, 2K] (g <= 0 wanted, plant geometry); obstacles (K, 4)
-    active zones [cx, cy, cz, radius, hx, hy, hz]; thrust_min [N]."""
+    active zones [cx, cy, cz, radius, hx, hy, hz]; thrust_min [N]; speed_command [T]
+    [rad/s] the rotor speed command sent at each step (None where the source did not
+    record it: a log's input for `sysid` identification of the rotor lag)."""
 
     t: np.ndarray
     X: np.ndarray
@@ -410,10 +418,12 @@ class SimResult:
     thrust_min: float
     plant_dt: float
     mpc_dt: float
+    speed_command: np.ndarray | None = None
 
     def save(self, path_npz: str, summary_path: str | None = None, summary=None):
         np.savez_compressed(path_npz, **{f.name: np.asarray(getattr(self, f.name))
-                                         for f in dataclasses.fields(self)})
+                                         for f in dataclasses.fields(self)
+                                         if getattr(self, f.name) is not None})
         if summary_path is not None:
             with open(summary_path, "w") as fh:
                 json.dump(summary if summary is not None else metrics.summarize(self), fh,
@@ -426,12 +436,14 @@ class SimResult:
         return dataclasses.replace(self, **{
             name: np.asarray(getattr(self, name))[keep] for name in (
                 "t", "X", "thrust", "vanes", "mode", "step_status", "body_clearance",
-                "energy", "reference", "reference_velocity", "keep_out")})
+                "energy", "reference", "reference_velocity", "keep_out",
+                "speed_command") if getattr(self, name) is not None})
 
     @staticmethod
     def load(path_npz: str) -> SimResult:
         data = np.load(path_npz)
-        kwargs = {f.name: data[f.name] for f in dataclasses.fields(SimResult)}
+        kwargs = {f.name: data[f.name] for f in dataclasses.fields(SimResult)
+                  if f.name in data}
         for name in ("thrust_min", "plant_dt", "mpc_dt"):
             kwargs[name] = float(kwargs[name])
         return SimResult(**kwargs)
@@ -514,7 +526,8 @@ def result_from_logs(stack: TickLog, task: task_lib.Task, pl: Plant, config: Sim
         predicted_contact=stack.predicted_contact,
         keep_out=stack.keep_out.reshape(X.shape[0], -1),
         obstacles=obstacle_zones(task.obstacles),
-        thrust_min=float(pl.params.thrust_min), plant_dt=config.plant_dt, mpc_dt=mpc_dt)
+        thrust_min=float(pl.params.thrust_min), plant_dt=config.plant_dt, mpc_dt=mpc_dt,
+        speed_command=stack.speed_command.reshape(-1))
 
 
 __all__ = ["SimConfig", "Conditions", "check_conditions", "Actuators", "Carry", "TickLog",

@@ -24,7 +24,6 @@ Records (`kind`):
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import threading
 from typing import NamedTuple
@@ -33,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dash_jax import plants, sim, state
+from dash_jax import actuation, plants, sim, state
 from dash_jax import task as task_lib
 
 CONTACT_LEG = 2e-3  # [m] leg compression above which the foot counts as on the ground
@@ -129,7 +128,8 @@ def to_result(log: DeployLog, task: task_lib.Task, mpc_dt: float) -> sim.SimResu
     """The armed part of a run (attitude records with t >= 0) as a `sim.SimResult`:
     X the assembled (measured) state at the attitude rate, thrust the thrust of the
     speed sent, vanes as sent, mode foot contact (leg compression > `CONTACT_LEG`),
-    step_status OK, body_clearance and keep_out of the measured state with the
+    step_status OK, speed_command the rotor speed sent (the thrust's inversion with the
+    controller's c1 + c2), body_clearance and keep_out of the measured state with the
     controller's parameters; tick arrays from the MPC records (solve_time: the compiled
     step's wall time)."""
     att, ticks = log.att, log.ticks
@@ -168,21 +168,21 @@ def to_result(log: DeployLog, task: task_lib.Task, mpc_dt: float) -> sim.SimResu
                            if ticks else np.zeros((0, 1), bool)),
         keep_out=np.asarray(keep_out), obstacles=sim.obstacle_zones(task.obstacles),
         thrust_min=float(params.thrust_min),
-        plant_dt=dt, mpc_dt=mpc_dt)
+        plant_dt=dt, mpc_dt=mpc_dt,
+        speed_command=np.asarray(actuation.motor_speed_for_thrust(
+            params, jnp.asarray(att["thrust"][keep], float))))
 
 
 def params_record(params) -> dict:
     """The DashParams fields as JSON-ready values (the header's)."""
-    return {f.name: _plain(getattr(params, f.name)) for f in dataclasses.fields(params)}
+    return params.to_dict()
 
 
 def header_params(header: dict):
     """The controller's `DashParams` recorded in a log's header."""
     from dash_jax.params import DashParams
 
-    fields = {k: np.asarray(v, float) if isinstance(v, list) else v
-              for k, v in header["params"].items()}
-    return DashParams(**fields).validate()
+    return DashParams.from_dict(header["params"])
 
 
 __all__ = ["LogWriter", "DeployLog", "read", "to_result", "params_record", "header_params",
