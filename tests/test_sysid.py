@@ -46,21 +46,34 @@ def test_csv_errors(tmp_path):
 
 
 # ---- trajectory identification ------------------------------------------------------
-def test_trajectory_fit_recovers_mass_and_spring(params):
+SLIDE_FRICTION = 0.35  # the test floor: slippery enough that the first touchdown slides
+
+
+@pytest.fixture(scope="module")
+def bounce_log(params):
+    """1.5 s of a robot dropped 0.25 m with 1 m/s forward speed onto a slippery floor
+    (friction 0.35: its first touchdown slides, v_t / v_n = 0.45), its rotors commanded
+    between 0.6 and 1.1 times the weight in 0.15 s phases, logged with motion-capture and
+    IMU noise (`sysid.LOG_NOISE`). The robot is 10 % heavier than the model, its spring
+    20 % softer, its c1, c2 5 % weaker and its rotors lag 40 ms (nominal 30 ms)."""
     import jax
     import jax.numpy as jnp
 
-    from dash_jax import contact, dynamics, state, terrain
+    from dash_jax import actuation, contact, dynamics, state, terrain
 
-    truth = sysid.apply_parameters(params, ("mass_scale", "spring_stiffness"),
-                                   np.log([1.10, 0.80]))
-    dt, n = 0.005, 300
+    truth = dataclasses.replace(
+        sysid.apply_parameters(params, ("mass_scale", "spring_stiffness", "thrust_scale"),
+                               np.log([1.10, 0.80, 0.95])), friction=SLIDE_FRICTION)
+    tau, dt, n = 0.04, 0.005, 300
     weight = float(params.total_mass * params.gravity)
     k = np.arange(n)
-    thrust = np.where((k * dt // 0.15) % 2 == 0, 0.6, 1.1) * weight
+    command = np.sqrt(np.where((k * dt // 0.15) % 2 == 0, 0.6, 1.1) * weight
+                      / float(params.thrust_coefficient))
+    thrust = np.asarray(sysid.rotor_thrust(truth, jnp.asarray(command), tau, dt))
     U = np.column_stack([thrust, np.zeros((n, 4))])
     ground = terrain.flat(0.0)
-    x0 = state.make_state((0.0, 0.0, float(dynamics.standing_height(truth)) + 0.25))
+    x0 = state.make_state((0.0, 0.0, float(dynamics.standing_height(truth)) + 0.25),
+                          velocity=(1.0, 0.0, 0.0))
 
     def body(x, u):
         x1 = contact.actuated_step(truth, x, u, dt, ground)[0]
@@ -68,25 +81,102 @@ def test_trajectory_fit_recovers_mass_and_spring(params):
 
     X = jax.jit(lambda x, us: jax.lax.scan(body, x, us)[1])(x0, jnp.asarray(U))
     X = np.concatenate([np.asarray(x0)[None], np.asarray(X)])
-    leg = X[:, state.LEG]
-    assert leg.max() > 0.02 and (leg == 0).mean() > 0.2  # stance and flight both logged
     rng = np.random.default_rng(0)
     noise = rng.normal(size=(X.shape[0], state.NDX)) * state.tangent(**sysid.LOG_NOISE)
     Xn = np.asarray(jax.vmap(state.retract)(jnp.asarray(X), jnp.asarray(noise)))
-    log = sysid.TrajectoryLog(Xn, U, dt, ground)
-    names = ("mass_scale", "spring_stiffness", "friction")
-    fit = sysid.fit_trajectory(params, log, names, window_steps=20, iterations=15)
+    # the logged thrust column is the model's inversion, as a robot would log it: the
+    # fit must use the speed commands instead
+    logged = np.column_stack([np.asarray(actuation.propeller_thrust(
+        params, jnp.stack([command, command]))), np.zeros((n, 4))])
+    return truth, tau, X, sysid.TrajectoryLog(Xn, logged, dt, ground, command)
+
+
+def test_rotor_model_is_the_simulators(params):
+    """sysid.rotor_thrust steps the rotors as sim.actuate does (first-order lag of the
+    speed command, T_p = (c1 + c2) W^2), and sim records the command it sent."""
+    import jax.numpy as jnp
+
+    from dash_jax import mpc, scenarios, sim, state
+
+    tau, dt = 0.04, 0.005
+    config = sim.SimConfig(plant_dt=dt, inner_loop=False)
+    sc = scenarios.hover(params)
+    cond = sim.Conditions(np.asarray(0.0), np.asarray(0.0), np.zeros(5), np.asarray(tau),
+                          np.asarray(np.inf))
+    weight = float(params.total_mass * params.gravity)
+    start = float(np.sqrt(0.5 * weight / params.thrust_coefficient))
+    act = sim.Actuators(jnp.asarray(start), jnp.zeros(4), jnp.asarray(start))
+    commands, produced = [], []
+    for ratio in np.linspace(0.5, 1.4, 12):
+        cmd = mpc.Command(jnp.asarray(ratio * weight), jnp.zeros(4), jnp.zeros(2),
+                          jnp.zeros(2), jnp.array([1.0, 0, 0, 0]), jnp.zeros(3))
+        u, act = sim.actuate(sc.task, sc.plant, cond, act, cmd, state.make_state(), config)
+        commands.append(float(act.speed_command))
+        produced.append(float(u[0]))
+    np.testing.assert_allclose(commands[1:], np.sqrt(np.linspace(0.5, 1.4, 12)[1:] * weight
+                                                     / float(params.thrust_coefficient)))
+    model = np.asarray(sysid.rotor_thrust(params, jnp.asarray([start] + commands), tau,
+                                          dt))[1:]
+    np.testing.assert_allclose(model, produced, rtol=1e-9)
+
+
+def test_trajectory_fit_recovers_the_robot(params, bounce_log):
+    """Anchored by c1 + c2 from the thrust stand (within 0.5 %, prior 1 %), the fit
+    recovers the mass, the spring, the rotor lag and the friction of the slide from a
+    1.5 s log, each inside 4 sigma of its reported uncertainty."""
+    truth, tau, X, log = bounce_log
+    from dash_jax import state
+
+    leg = X[:, state.LEG]
+    assert leg.max() > 0.02 and (leg < 1e-9).mean() > 0.2  # stance and flight both logged
+    stand = sysid.apply_parameters(params, ("thrust_scale",), np.log([0.95 * 1.005]))
+    names = ("mass_scale", "spring_stiffness", "friction", "thrust_scale",
+             "motor_time_constant")
+    fit = sysid.fit_trajectory(stand, log, names, prior_sigma={"thrust_scale": 0.01})
     assert fit.cost_history[-1] < fit.cost_history[0]
-    mass, k_spring = float(truth.total_mass), float(truth.spring_stiffness)
-    assert abs(fit.values["mass_scale"] / mass - 1) < 0.02
-    assert abs(fit.values["spring_stiffness"] / k_spring - 1) < 0.05
-    # the reported uncertainty covers the error (4 sigma: one log, one seed)
-    assert abs(fit.values["mass_scale"] - mass) < 4 * fit.sigma["mass_scale"]
-    assert abs(fit.values["spring_stiffness"] - k_spring) < 4 * fit.sigma["spring_stiffness"]
-    # a vertical bounce has no tangential force: friction keeps its prior (unidentified)
-    assert fit.sigma["friction"] > 0.3 * float(params.friction)
+    expected = {"mass_scale": (float(truth.total_mass), 0.02),
+                "spring_stiffness": (float(truth.spring_stiffness), 0.05),
+                "friction": (SLIDE_FRICTION, 0.10),
+                "thrust_scale": (float(truth.thrust_coefficient), 0.03),
+                "motor_time_constant": (tau, 0.10)}
+    for name, (value, tolerance) in expected.items():
+        assert abs(fit.values[name] / value - 1) < tolerance, (name, fit.values[name])
+        assert abs(fit.values[name] - value) < 4 * fit.sigma[name], name
+    # c1 and c2 keep the stand's ratio
+    assert float(fit.params.c1 / fit.params.c2) == pytest.approx(
+        float(params.c1 / params.c2))
     # the fitted model predicts the log to its noise level
     assert fit.prediction_rms_after < 1.3 < fit.prediction_rms_before
+
+
+def test_mass_and_force_scale_are_one_direction(params, bounce_log):
+    """Without an anchor, the mass and c1 + c2 are one direction of the problem (every
+    force scales with the mass): the fit reports them correlated near +1 and their
+    ratio, the thrust per kilogram, is still right."""
+    truth, _, _, log = bounce_log
+    names = ("mass_scale", "thrust_scale", "spring_stiffness")
+    fit = sysid.fit_trajectory(params, log, names, iterations=8)
+    assert fit.correlation[0, 1] > 0.9
+    per_kg = fit.values["thrust_scale"] / fit.values["mass_scale"]
+    assert per_kg == pytest.approx(float(truth.thrust_coefficient / truth.total_mass),
+                                   rel=0.03)
+
+
+def test_parameter_file_round_trip(params, tmp_path, bounce_log):
+    from dash_jax import DashParams
+
+    truth = bounce_log[0]
+    path = str(tmp_path / "p.json")
+    truth.save(path, note="test")
+    back = DashParams.load(path)
+    assert float(back.total_mass) == pytest.approx(float(truth.total_mass))
+    np.testing.assert_allclose(back.body_inertia, truth.body_inertia)
+    (tmp_path / "bad.json").write_text('{"params": {"body_mas": 3.0}}')
+    with pytest.raises(ValueError, match="unknown DashParams fields"):
+        DashParams.load(str(tmp_path / "bad.json"))
+    (tmp_path / "neg.json").write_text('{"body_mass": -1.0}')
+    with pytest.raises(ValueError, match="body_mass must be positive"):
+        DashParams.load(str(tmp_path / "neg.json"))
 
 
 def test_trajectory_fit_rejects_bad_input(params):
@@ -100,3 +190,8 @@ def test_trajectory_fit_rejects_bad_input(params):
     bad = log._replace(U=np.zeros((9, 4)))
     with pytest.raises(ValueError, match=r"X \[T, 15\] and U \[T-1, 5\]"):
         sysid.fit_trajectory(params, bad, ("mass_scale",), window_steps=4)
+    with pytest.raises(ValueError, match="needs speed_command"):
+        sysid.fit_trajectory(params, log, ("thrust_scale",), window_steps=4)
+    with pytest.raises(ValueError, match="prior_sigma"):
+        sysid.fit_trajectory(params, log, ("mass_scale",), window_steps=4,
+                             prior_sigma={"friction": 0.1})
