@@ -33,6 +33,8 @@ lane_b=("contact_step.py --dtypes float64" "vs_crocoddyl.py"
 # Scripts not smoke-run here, with the reason.
 declare -A skipped=(
     [montecarlo_baseline.py]="its smoke run takes about 4 minutes of CPU; run it by hand"
+    [sysid_trajectory.py]="its smoke run compiles three closed loops and six fits (about 9 minutes of CPU); tests/test_sysid.py covers the fit"
+    [sysid_montecarlo.py]="its smoke run compiles two closed loops, a fit and two Monte Carlo batches (about 6 minutes of CPU); run it by hand"
 )
 
 declare -A listed=()

@@ -560,8 +560,8 @@ def _identify(args) -> int:
           f"{before['windows']}): position {before['median']['position_rms'] * 1e3:.1f} -> "
           f"{after['median']['position_rms'] * 1e3:.1f} mm, velocity "
           f"{before['median']['velocity_rms']:.3f} -> {after['median']['velocity_rms']:.3f}"
-          f" m/s, tilt {np.degrees(before['median']['tilt_rms']):.2f} -> "
-          f"{np.degrees(after['median']['tilt_rms']):.2f} deg")
+          f" m/s, tilt {np.degrees(before['median']['tilt_rms']):.3f} -> "
+          f"{np.degrees(after['median']['tilt_rms']):.3f} deg")
     if not args.no_plots:
         path = plots.prediction_error_figure(before, after,
                                              os.path.join(args.out, "prediction_error.png"))

@@ -1,0 +1,201 @@
+"""Trajectory identification measured: accuracy, the gradient's part, a model it does not share.
+
+    python benchmarks/sysid_trajectory.py            # every part (about 25 min on 2 cores)
+    python benchmarks/sysid_trajectory.py --parts lcp gradients
+    python benchmarks/sysid_trajectory.py --smoke    # short logs, few iterations
+
+Writes benchmarks/results/sysid_trajectory_<backend>.json with three parts:
+
+- lcp: a robot that differs from the model (`TRUTH`: 6 % heavier, spring 15 % softer,
+  c1 + c2 4 % weaker, friction 0.6 for 0.8, rotors lagging 40 ms for 30 ms) hops 10 s
+  in place and flies 10 s at 0.5 m/s under the nominal controller on the LCP plant, with
+  the rotor lag in the loop, and one 2 s maneuver that informs the friction (started
+  standing with 1 m/s forward: the foot slides; hopping and flight never load the
+  friction cone to its edge). The logs get motion-capture and IMU noise
+  (`sysid.LOG_NOISE`). The fit starts from the nominal model with c1, c2 from the
+  thrust stand (the truth's, 0.5 % off, prior 1 %: the trajectory alone cannot tell the
+  scale of the forces, see `sysid.PRIOR_SIGMA`) and reports per parameter the truth, the
+  estimate, its one-sigma uncertainty and which logs inform it (the sigma from each log
+  alone).
+- gradients: the same fit on the hop and slide logs with the relaxed contact gradient
+  (rho = 1e-2, the default), the exact one (rho = 0) and Nelder-Mead without gradients
+  (the same windows, start states fixed at the logged ones), each with its cost history,
+  cost evaluations, wall time and errors.
+- mujoco: logs of the MuJoCo (C) plant (soft contacts at 1 ms, a model the fit does not
+  share) of a robot 15 % heavier with a 25 % softer spring and 40 ms rotors (hop 10 s,
+  fly 8 s, noise-free states); prediction error over 0.5 s open-loop windows with the
+  nominal and the identified model (c1 + c2 anchored at the stand's, prior 1 %).
+"""
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import add_output_args, output_dir, write  # noqa: E402
+
+from dash_jax import DashParams, contact, mpc, plants, scenarios, sim, state, sysid, terrain  # noqa: E402,E501
+
+NOMINAL = DashParams.default()
+TRUTH = dataclasses.replace(
+    sysid.apply_parameters(NOMINAL, ("mass_scale", "spring_stiffness", "thrust_scale"),
+                           np.log([1.06, 0.85, 0.96])), friction=0.6)
+TRUTH_TAU = 0.04  # [s]
+MUJOCO_TRUTH = sysid.apply_parameters(NOMINAL, ("mass_scale", "spring_stiffness"),
+                                      np.log([1.15, 0.75]))
+STAND_ERROR = 1.005  # the stand's c1 + c2 over the truth's
+STAND_PRIOR = {"thrust_scale": 0.01}
+NAMES = ("mass_scale", "spring_stiffness", "spring_damping", "friction", "c4",
+         "thrust_scale", "motor_time_constant")
+# (scenario, duration [s], start velocity) of the LCP logs
+LCP_LOGS = (("hop", 10.0, None), ("fly", 10.0, None), ("slide", 2.0, (1.0, 0.0, 0.0)))
+
+
+def closed_loop(plant_params, name, duration, start_velocity, kind, tau, controller):
+    """A `sim.SimResult` of the nominal controller on a plant of plant_params (slide:
+    the hop scenario started with a forward velocity)."""
+    scenario = "hop" if name == "slide" else name
+    kwargs = {"duration": duration}
+    if start_velocity is not None:
+        kwargs["start_velocity"] = start_velocity
+    sc = scenarios.SCENARIOS[scenario](NOMINAL, **kwargs)
+    pl = plants.plant(plant_params, sc.plant.terrain)
+    config = sim.SimConfig(plant_kind=kind, motor_time_constant=tau,
+                           rotor_lead=sim.MOTOR_TIME_CONSTANT)
+    return sim.simulate(controller, sc.task, pl, sc.x0, duration, config)
+
+
+def noisy(log, seed):
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(log.X.shape[0], state.NDX)) * state.tangent(**sysid.LOG_NOISE)
+    X = np.asarray(jax.vmap(state.retract)(jnp.asarray(log.X), jnp.asarray(d)))
+    return log._replace(X=X)
+
+
+def truth_values(truth, tau):
+    return {n: sysid.start_value(truth, n, tau) for n in NAMES}
+
+
+def table(fit, truth):
+    rows = {}
+    for n in fit.names:
+        v, s, t = fit.values[n], fit.sigma[n], truth[n]
+        rows[n] = {"truth": t, "fitted": v, "sigma": s, "error": v / t - 1,
+                   "z": (v - t) / s if s > 0 else None}
+    return rows
+
+
+def part_lcp(args, logs, stand):
+    t0 = time.perf_counter()
+    fit = sysid.fit_trajectory(stand, list(logs.values()), NAMES, iterations=args.iterations,
+                               prior_sigma=STAND_PRIOR)
+    wall = time.perf_counter() - t0
+    truth = truth_values(TRUTH, TRUTH_TAU)
+    out = {"names": list(NAMES), "logs_s": {k: v.U.shape[0] * v.dt for k, v in logs.items()},
+           "table": table(fit, truth), "wall_s": wall,
+           "prediction_rms_before": fit.prediction_rms_before,
+           "prediction_rms_after": fit.prediction_rms_after,
+           "correlation": np.asarray(fit.correlation).tolist()}
+    # which log informs which parameter: the sigma from each log alone (short fits)
+    informs = {}
+    for key, lg in logs.items():
+        one = sysid.fit_trajectory(stand, lg, NAMES, iterations=max(2, args.iterations // 3),
+                                   prior_sigma=STAND_PRIOR)
+        informs[key] = {n: one.sigma[n] / abs(one.values[n]) for n in NAMES}
+    out["relative_sigma_per_log"] = informs
+    out["prior_relative_sigma"] = sysid.PRIOR_SIGMA
+    return out
+
+
+def part_gradients(args, logs, stand):
+    names = ("mass_scale", "spring_stiffness", "spring_damping", "friction",
+             "motor_time_constant")
+    data = [logs["hop"], logs["slide"]]
+    truth = truth_values(TRUTH, TRUTH_TAU)
+    out = {"names": list(names), "logs": ["hop", "slide"]}
+    for label, rho in (("relaxed", 1e-2), ("exact", 0.0)):
+        t0 = time.perf_counter()
+        fit = sysid.fit_trajectory(stand, data, names, iterations=args.iterations,
+                                   contact_config=contact.ContactConfig(rho=rho),
+                                   prior_sigma=None)
+        out[label] = {"rho": rho, "cost_history": fit.cost_history.tolist(),
+                      "evaluations": fit.evaluations, "wall_s": time.perf_counter() - t0,
+                      "table": table(fit, truth)}
+    t0 = time.perf_counter()
+    fit = sysid.fit_trajectory_gradient_free(stand, data, names,
+                                             evaluations=args.evaluations)
+    out["gradient_free"] = {"method": "Nelder-Mead, start states fixed",
+                            "cost_history": fit.cost_history[:: max(1, len(
+                                fit.cost_history) // 100)].tolist(),
+                            "final_cost": float(fit.cost_history[-1]),
+                            "evaluations": fit.evaluations,
+                            "wall_s": time.perf_counter() - t0,
+                            "errors": {n: fit.values[n] / truth[n] - 1 for n in names}}
+    return out
+
+
+def part_mujoco(args, controller):
+    logs, scale = [], 1.0 if not args.smoke else 0.05
+    for name, duration in (("hop", 10.0), ("fly", 8.0)):
+        result = closed_loop(MUJOCO_TRUTH, name, max(1.0, duration * scale), None,
+                             plants.MuJoCoPlant(), TRUTH_TAU, controller)
+        logs.append(sysid.TrajectoryLog.from_result(result, terrain.flat(0.0)))
+    before = sysid.prediction_error(NOMINAL, logs)
+    fit = sysid.fit_trajectory(NOMINAL, logs, NAMES, iterations=args.iterations,
+                               prior_sigma=STAND_PRIOR)
+    after = sysid.prediction_error(fit.params, logs, motor_time_constant=fit.motor_time_constant)
+    truth = truth_values(MUJOCO_TRUTH, TRUTH_TAU)
+    return {"plant": "mujoco", "logs_s": [lg.U.shape[0] * lg.dt for lg in logs],
+            "table": table(fit, truth), "prediction_before": before["median"],
+            "prediction_after": after["median"], "windows": before["windows"],
+            "horizon_s": before["horizon_s"],
+            "position_error_ratio": after["median"]["position_rms"]
+            / before["median"]["position_rms"],
+            "velocity_error_ratio": after["median"]["velocity_rms"]
+            / before["median"]["velocity_rms"]}
+
+
+def main(argv=None):
+    parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser.add_argument("--parts", nargs="+", default=["lcp", "gradients", "mujoco"],
+                        choices=["lcp", "gradients", "mujoco"])
+    parser.add_argument("--iterations", type=int, default=sysid.ITERATIONS)
+    parser.add_argument("--evaluations", type=int, default=300,
+                        help="Nelder-Mead's cost evaluations")
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.iterations, args.evaluations = 2, 10
+    controller = mpc.Controller(mpc.MPCConfig())
+    stand = sysid.apply_parameters(NOMINAL, ("thrust_scale",), np.log([0.96 * STAND_ERROR]))
+    out = {"truth": truth_values(TRUTH, TRUTH_TAU), "stand_error": STAND_ERROR - 1,
+           "iterations": args.iterations}
+    logs = {}
+    if {"lcp", "gradients"} & set(args.parts):
+        for i, (name, duration, v0) in enumerate(LCP_LOGS):
+            d = 1.0 if args.smoke else duration
+            t0 = time.perf_counter()
+            result = closed_loop(TRUTH, name, d, v0, plants.LCPPlant(), TRUTH_TAU,
+                                 controller)
+            logs[name] = noisy(sysid.TrajectoryLog.from_result(result, terrain.flat(0.0)), i)
+            print(f"{name}: {d:.0f} s logged in {time.perf_counter() - t0:.0f} s", flush=True)
+    for part in args.parts:
+        t0 = time.perf_counter()
+        out[part] = {"lcp": lambda: part_lcp(args, logs, stand),
+                     "gradients": lambda: part_gradients(args, logs, stand),
+                     "mujoco": lambda: part_mujoco(args, controller)}[part]()
+        print(f"{part}: {time.perf_counter() - t0:.0f} s", flush=True)
+        args.out = output_dir(args)
+        write("sysid_trajectory", out, args)
+
+
+if __name__ == "__main__":
+    main()
