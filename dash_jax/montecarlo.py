@@ -17,9 +17,12 @@ Each trial draws, from its own seed (`Trial.seed`, so any trial can be replayed 
 The controller keeps the nominal parameters (`DashParams.default()`).
 
 A batch of trials is one jitted, vmapped program (`sim.make_run`); its leading axis is
-sharded over every local device with `jax.sharding` (one code path for one CPU, one GPU
-or several GPUs; several hosts: start each with `jax.distributed.initialize()` and the
-same arguments, and every process runs its share of `jax.devices()`). On a CPU trials
+sharded over every local device with `jax.sharding`, or over the `devices` given to
+`run` (one code path for one CPU, one GPU or several GPUs; benchmarks/montecarlo_scaling.py
+measures 1, 2, 4 and 8). The mesh holds only this process's devices, so processes on
+several hosts share no work: each runs all the trials it is asked for, the same ones on
+every host unless each gets its own seeds (host i: `seed` + i * `trials`), and their
+reports are pooled by hand (no `jax.distributed.initialize()` needed). On a CPU trials
 run in batches of 4 by default: a batch of 25 stalled XLA's CPU thread pool (both
 intra-op threads waiting inside the vmapped LU solves, no progress for minutes), while
 batches of 3 and 4 ran. Each trial's traces become a `sim.SimResult`; success means
@@ -208,7 +211,12 @@ class Runner:
     """Compiled batch runner of one scenario length and configuration (static), reused
     across batches of the same size."""
 
-    def __init__(self, controller: mpc.Controller, config: sim.SimConfig, ticks: int):
+    def __init__(self, controller: mpc.Controller, config: sim.SimConfig, ticks: int,
+                 devices=None):
+        """devices: the jax devices a batch is sharded over (default every local one)."""
+        self.devices = tuple(jax.local_devices() if devices is None else devices)
+        if not self.devices:
+            raise ValueError(f"devices must name at least one device, got {devices!r}")
         if not config.plant_kind.jittable:
             raise ValueError("the Monte Carlo needs a jittable plant (lcp or mjx); run "
                              "MuJoCo (C) trials one by one with --replay")
@@ -223,8 +231,8 @@ class Runner:
 
     def __call__(self, pl, task, cond, x0, keys):
         """TickLog [B, ticks, ...] of a batch of trials (stacked pytrees, leading axis B),
-        the batch sharded over every local device (B padded to a multiple of them)."""
-        devices = jax.local_devices()
+        the batch sharded over `self.devices` (B padded to a multiple of them)."""
+        devices = self.devices
         b = keys.shape[0]
         pad = (-b) % len(devices)
         args = (pl, task, cond, x0, keys)
@@ -255,13 +263,15 @@ def evaluate(name: str, trial: Trial, sc, result: sim.SimResult) -> dict:
 def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         config: sim.SimConfig | None = None, controller: mpc.Controller | None = None,
         dist: Distributions | None = None, batch: int | None = None,
-        out_dir: str | None = None, progress=None, dtype=jnp.float64) -> dict:
+        out_dir: str | None = None, progress=None, dtype=jnp.float64,
+        devices=None) -> dict:
     """Run `trials` trials of scenario `name` with seeds seed .. seed + trials - 1.
 
     batch: trials per compiled batch (default: 4 per device on a CPU, see the module
     docstring, 256 per device otherwise); out_dir: the JSON report is rewritten there
     after every batch (partial results); progress(done, total): called after every
     batch. config: default `loop_config()`; controller: default `harness_controller(dist)`.
+    devices: the jax devices each batch is sharded over (default every local one).
     Returns the report (`report`)."""
     if name not in scenarios.SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
@@ -273,10 +283,9 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     duration = duration or default_duration(name, dist)
     ticks = int(round(duration / controller.config.dt))
     params = DashParams.default().astype(dtype)
-    ndev = len(jax.local_devices())
-    cpu = jax.local_devices()[0].platform == "cpu"
-    batch = batch or (4 if cpu else 256) * ndev
-    runner = Runner(controller, config, ticks)
+    runner = Runner(controller, config, ticks, devices)
+    cpu = runner.devices[0].platform == "cpu"
+    batch = batch or (4 if cpu else 256) * len(runner.devices)
     results, start = [], time.perf_counter()
     for first in range(0, trials, batch):
         seeds = range(seed + first, seed + min(trials, first + batch))
@@ -294,7 +303,8 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
             one = jax.tree.map(lambda a, j=j: a[j], logs)
             res = sim.result_from_logs(one, sc.task, p, config, controller.config.dt)
             results.append(evaluate(name, t, sc, res))
-        rep = report(name, results, duration, dist, config, time.perf_counter() - start)
+        rep = report(name, results, duration, dist, config, time.perf_counter() - start,
+                     runner.devices)
         if out_dir is not None:
             write_report(rep, out_dir)
         if progress is not None:
@@ -302,8 +312,9 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     return rep
 
 
-def report(name, results, duration, dist, config, wall_s) -> dict:
-    """Success and crash rates with 95 % intervals, the failed trials, per-factor data."""
+def report(name, results, duration, dist, config, wall_s, devices=None) -> dict:
+    """Success and crash rates with 95 % intervals, the failed trials, per-factor data.
+    devices: those the trials ran on (default every local one), named in "device"."""
     n = len(results)
     ok = sum(r["success"] for r in results)
     crashes = sum(r["crashed"] for r in results)
@@ -311,10 +322,10 @@ def report(name, results, duration, dist, config, wall_s) -> dict:
     for r in results:
         for c in r["failed_checks"]:
             reasons[c] = reasons.get(c, 0) + 1
-    d = jax.local_devices()[0]
+    devices = jax.local_devices() if devices is None else devices
+    d = devices[0]
     return {"scenario": name, "trials": n, "duration_s": duration,
-            "device": f"{d.platform}:{getattr(d, 'device_kind', '')} x "
-                      f"{len(jax.local_devices())}",
+            "device": f"{d.platform}:{getattr(d, 'device_kind', '')} x {len(devices)}",
             "plant": type(config.plant_kind).__name__, "wall_s": wall_s,
             "success_rate": ok / n, "success_ci95": wilson(ok, n),
             "crash_rate": crashes / n, "crash_ci95": wilson(crashes, n),
