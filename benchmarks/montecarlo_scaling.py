@@ -22,6 +22,10 @@ per count:
 and `identical_across_device_counts`: whether every trial's success and metrics are the
 same on every count as on one device (floats equal to `RTOL` relative, `ATOL`
 absolute, the tolerances of tests/test_montecarlo.py), with the largest difference.
+One device is the reference unless --devices leaves it out (to measure 1 in one call
+and 2 4 8 in another, into another --out): then the smallest count measured is
+(`reference_devices`), and the efficiency is (trials_per_s[k] / trials_per_s[ref]) /
+(k / ref).
 
 The trials are short (1.5 s by default, a traverse trial lasts 22 s): this measures
 throughput, and their success means nothing (the strip is never reached); the rates at
@@ -76,7 +80,7 @@ def counts_to_run(requested, available, trials, per_device):
             raise ValueError(f"--trials {trials} must be a multiple of the batch "
                              f"{per_device * k} (--batch-per-device {per_device} x {k} "
                              "devices) and at least two batches")
-    return list(requested)
+    return sorted(set(requested))
 
 
 def measure(trials, duration, controller, devices, batch):
@@ -149,15 +153,15 @@ def main(argv=None):
         SMOKE["batch_per_device"] if args.smoke
         else BATCH_PER_DEVICE.get(local[0].platform, GPU_BATCH_PER_DEVICE))
     counts = counts_to_run(args.devices, len(local), trials, per_device)
-    if not counts or counts[0] != 1:
-        raise ValueError(f"the device counts {counts} must start with 1, the reference of "
-                         "the efficiency and of the per-trial comparison")
+    if not counts:
+        raise ValueError(f"--trials {trials} gives no device count two batches of "
+                         f"--batch-per-device {per_device} per device")
     controller = (mpc.Controller(mpc.MPCConfig(**SMALL)) if args.small
                   else montecarlo.harness_controller())
     out = {"scenario": SCENARIO, "device": device_name(), "available_devices": len(local),
            "trials": trials, "duration_s": duration,
            "ticks": int(round(duration / controller.config.dt)),
-           "batch_per_device": per_device,
+           "batch_per_device": per_device, "reference_devices": counts[0],
            "controller": "small" if args.small else "harness",
            "mpc": {"horizon": controller.config.horizon,
                    "iterations": controller.config.iterations},
@@ -169,10 +173,11 @@ def main(argv=None):
         if reference is None:
             reference = rep["results"]
             out["identical_across_device_counts"], out["largest_difference"] = True, {
-                "relative": 0.0, "absolute": 0.0, "seed": None, "field": None}
+                "devices": k, "relative": 0.0, "absolute": 0.0, "seed": None,
+                "field": None}
         equal, worst = largest_difference(reference, rep["results"])
         base = out["counts"][0]["trials_per_s"] if out["counts"] else timing["trials_per_s"]
-        timing["scaling_efficiency"] = timing["trials_per_s"] / base / k
+        timing["scaling_efficiency"] = timing["trials_per_s"] / base / (k / counts[0])
         timing["identical_to_one_device"], timing["largest_difference"] = equal, worst
         out["counts"].append(timing)
         out["identical_across_device_counts"] &= equal
