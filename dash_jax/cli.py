@@ -494,7 +494,10 @@ def main(argv=None) -> int:
                        "success and crash rates")
     p.add_argument("scenario", choices=sorted(DURATIONS))
     _add_sim_options(p, None)
-    p.add_argument("--trials", type=int, default=64)
+    p.add_argument("--trials", type=int, default=64,
+                   help="trials, seeds --seed .. --seed + trials - 1, sharded over this "
+                        "process's devices (processes on several hosts share no work: "
+                        "give each its own --seed)")
     p.add_argument("--batch", type=int, default=None,
                    help="trials per compiled batch (default: 4 per CPU, 256 per GPU)")
     p.add_argument("--replay", type=int, default=None, metavar="SEED",
