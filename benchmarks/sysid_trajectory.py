@@ -18,9 +18,11 @@ Writes benchmarks/results/sysid_trajectory_<backend>.json with three parts:
   estimate, its one-sigma uncertainty and which logs inform it (the sigma from each log
   alone).
 - gradients: the same fit on the hop and slide logs with the relaxed contact gradient
-  (rho = 1e-2, the default), the exact one (rho = 0) and Nelder-Mead without gradients
-  (the same windows, start states fixed at the logged ones), each with its cost history,
-  cost evaluations, wall time and errors.
+  (rho = 1e-2, the default), the exact one (rho = 0), optax's L-BFGS on the relaxed
+  gradient instead of Levenberg-Marquardt, and Nelder-Mead without gradients (the same
+  windows, start states fixed at the logged ones), each with its cost history, cost
+  evaluations, wall time and errors. A run of some parts keeps the others of an earlier
+  JSON in the output folder.
 - mujoco: logs of the MuJoCo (C) plant (soft contacts at 1 ms, a model the fit does not
   share) of a robot 15 % heavier with a 25 % softer spring and 40 ms rotors (hop 10 s,
   fly 8 s, noise-free states); prediction error over 0.5 s open-loop windows with the
@@ -29,6 +31,7 @@ Writes benchmarks/results/sysid_trajectory_<backend>.json with three parts:
 
 import argparse
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -58,6 +61,7 @@ NAMES = ("mass_scale", "spring_stiffness", "spring_damping", "friction", "c4",
          "thrust_scale", "motor_time_constant")
 # (scenario, duration [s], start velocity) of the LCP logs
 LCP_LOGS = (("hop", 10.0, None), ("fly", 10.0, None), ("slide", 2.0, (1.0, 0.0, 0.0)))
+PARTS = ("lcp", "gradients", "mujoco")
 
 
 def closed_loop(plant_params, name, duration, start_velocity, kind, tau, controller):
@@ -131,6 +135,13 @@ def part_gradients(args, logs, stand):
                       "evaluations": fit.evaluations, "wall_s": time.perf_counter() - t0,
                       "table": table(fit, truth)}
     t0 = time.perf_counter()
+    fit = sysid.fit_trajectory(stand, data, names, iterations=args.iterations,
+                               solver="lbfgs")
+    out["lbfgs"] = {"rho": 1e-2, "solver": "optax L-BFGS, free start states",
+                    "cost_history": fit.cost_history.tolist(),
+                    "evaluations_at_least": fit.evaluations,
+                    "wall_s": time.perf_counter() - t0, "table": table(fit, truth)}
+    t0 = time.perf_counter()
     fit = sysid.fit_trajectory_gradient_free(stand, data, names,
                                              evaluations=args.evaluations)
     out["gradient_free"] = {"method": "Nelder-Mead, start states fixed",
@@ -166,9 +177,11 @@ def part_mujoco(args, controller):
 
 def main(argv=None):
     parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
-    parser.add_argument("--parts", nargs="+", default=["lcp", "gradients", "mujoco"],
-                        choices=["lcp", "gradients", "mujoco"])
+    parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
     parser.add_argument("--iterations", type=int, default=sysid.ITERATIONS)
+    parser.add_argument("--logs", default=None,
+                        help="folder that keeps the LCP plant's closed-loop logs between "
+                             "runs (default: simulate them every run)")
     parser.add_argument("--evaluations", type=int, default=300,
                         help="Nelder-Mead's cost evaluations")
     args = parser.parse_args(argv)
@@ -178,13 +191,29 @@ def main(argv=None):
     stand = sysid.apply_parameters(NOMINAL, ("thrust_scale",), np.log([0.96 * STAND_ERROR]))
     out = {"truth": truth_values(TRUTH, TRUTH_TAU), "stand_error": STAND_ERROR - 1,
            "iterations": args.iterations}
+    args.out = output_dir(args)
+    earlier = os.path.join(args.out, f"sysid_trajectory_{jax.devices()[0].platform}.json")
+    if not args.smoke and os.path.exists(earlier):  # keep the parts not rerun
+        with open(earlier) as f:
+            kept = {k: v for k, v in json.load(f).items() if k in PARTS
+                    and k not in args.parts}
+        out.update(kept)
+        if kept:
+            print(f"keeping {sorted(kept)} from {earlier}", flush=True)
     logs = {}
     if {"lcp", "gradients"} & set(args.parts):
         for i, (name, duration, v0) in enumerate(LCP_LOGS):
             d = 1.0 if args.smoke else duration
             t0 = time.perf_counter()
-            result = closed_loop(TRUTH, name, d, v0, plants.LCPPlant(), TRUTH_TAU,
-                                 controller)
+            cached = args.logs and os.path.join(args.logs, f"{name}_{d:g}s.npz")
+            if cached and os.path.exists(cached):
+                result = sim.SimResult.load(cached)
+            else:
+                result = closed_loop(TRUTH, name, d, v0, plants.LCPPlant(), TRUTH_TAU,
+                                     controller)
+                if cached:
+                    os.makedirs(args.logs, exist_ok=True)
+                    result.save(cached)
             logs[name] = noisy(sysid.TrajectoryLog.from_result(result, terrain.flat(0.0)), i)
             print(f"{name}: {d:.0f} s logged in {time.perf_counter() - t0:.0f} s", flush=True)
     for part in args.parts:
@@ -193,7 +222,6 @@ def main(argv=None):
                      "gradients": lambda: part_gradients(args, logs, stand),
                      "mujoco": lambda: part_mujoco(args, controller)}[part]()
         print(f"{part}: {time.perf_counter() - t0:.0f} s", flush=True)
-        args.out = output_dir(args)
         write("sysid_trajectory", out, args)
 
 

@@ -28,6 +28,12 @@ import jax.numpy as jnp
 
 from dash_jax.params import DashParams
 
+# [s] rotor speed time constant of the ESC and the 10-inch coaxial rotors. Brushless
+# rotors of this size spin up with time constants of 20 to 50 ms under ESC speed control
+# (larger props are slower); 30 ms is the middle of that range. Not measured on DASH:
+# `sysid.fit_trajectory` identifies it from logged speed commands ("motor_time_constant").
+MOTOR_TIME_CONSTANT = 0.03
+
 NU = 5  # u = [T_p, alpha_1..4]
 
 class Wrench(NamedTuple):

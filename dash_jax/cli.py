@@ -495,6 +495,35 @@ def _replay_log(args) -> int:
     return 0 if all(c["passed"] for c in summary["checks"].values()) else 1
 
 
+def trajectory_logs(paths, ground=None):
+    """`sysid.TrajectoryLog`s from files: .npz (a `sim.SimResult` as `dash-jax hop` and
+    the other scenario commands save it) or .jsonl (a `dash-jax deploy` log: the
+    attitude records' assembled states, the speed sent and the vanes sent). The terrain
+    is flat ground at height 0 (`ground` replaces it): a log's contacts are the foot's
+    on the floor; the strips the traverse flies over are never touched."""
+    from dash_jax import scenarios, sim, sysid, terrain
+    from dash_jax.deploy import log as deploy_log
+
+    ground = terrain.flat(0.0) if ground is None else ground
+    out = []
+    for path in paths:
+        if path.endswith(".npz"):
+            result = sim.SimResult.load(path)
+        elif path.endswith(".jsonl"):
+            data = deploy_log.read(path)
+            sc = scenarios.SCENARIOS[data.header["scenario"]](
+                deploy_log.header_params(data.header))
+            result = deploy_log.to_result(data, sc.task, data.header["mpc_dt"])
+        else:
+            raise SystemExit(f"identify: {path}: a log is a .npz (simulation result) or a "
+                             ".jsonl (deploy log)")
+        out.append(sysid.TrajectoryLog.from_result(result, ground))
+    if len({lg.dt for lg in out}) > 1:
+        raise SystemExit(f"identify: the logs have different sample periods "
+                         f"{sorted({lg.dt for lg in out})}: identify each rate apart")
+    return out
+
+
 def _identify(args) -> int:
     """Trajectory identification of logs: fitted parameters, report, plots."""
     import json
@@ -506,7 +535,7 @@ def _identify(args) -> int:
 
     _setup(args)
     params = DashParams.load(args.params) if args.params else DashParams.default()
-    logs = sysid.load_trajectory_logs(args.logs)
+    logs = trajectory_logs(args.logs)
     names = tuple(args.names) if args.names else sysid.default_names(logs)
     samples = sum(lg.X.shape[0] for lg in logs)
     print(f"identify: {len(logs)} log(s), {samples} samples at {logs[0].dt * 1e3:g} ms "

@@ -48,10 +48,8 @@ from dash_jax import actuation, attitude, dynamics, metrics, mpc, plants, state
 from dash_jax import task as task_lib
 from dash_jax.plants import Plant
 
-# [s] rotor speed time constant of the ESC and the 10-inch coaxial rotors. Brushless
-# rotors of this size spin up with time constants of 20 to 50 ms under ESC speed control
-# (larger props are slower); 30 ms is the middle of that range. Not identified on DASH.
-MOTOR_TIME_CONSTANT = 0.03
+# [s] the rotors' time constant (`actuation.MOTOR_TIME_CONSTANT`, where it is explained)
+MOTOR_TIME_CONSTANT = actuation.MOTOR_TIME_CONSTANT
 # [rad/s] vane servo slew rate: a standard digital servo turns 60 degrees in 0.1 s.
 SERVO_RATE = np.pi / 3 / 0.1
 NOISE_CHANNELS = ("position", "rotation", "velocity", "body_rate", "leg")

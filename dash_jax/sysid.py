@@ -360,10 +360,9 @@ def _physical(params: DashParams, name, tau):
 def start_value(params: DashParams, name: str, motor_time_constant: float | None = None):
     """The physical value of a trajectory parameter in `params` (the units of
     `TrajectoryFit.values`); the rotor time constant is the nominal
-    `sim.MOTOR_TIME_CONSTANT` unless given."""
-    from dash_jax import sim
-
-    tau = sim.MOTOR_TIME_CONSTANT if motor_time_constant is None else motor_time_constant
+    `actuation.MOTOR_TIME_CONSTANT` unless given."""
+    tau = (actuation.MOTOR_TIME_CONSTANT if motor_time_constant is None
+           else motor_time_constant)
     return _physical(params, name, tau)
 
 
@@ -395,8 +394,6 @@ def trajectory_problem(params: DashParams, logs, names, window_steps: int = WIND
     """The multiple-shooting problem of `fit_trajectory` (shared with the comparison of
     gradients in benchmarks/sysid_gradients.py): windows, their inputs as a function of
     theta, the residuals and the cost."""
-    from dash_jax import sim  # the loop's rotor time constant (sim imports no sysid)
-
     _validate_names(names, allow_none=True)
     logs = [logs] if isinstance(logs, TrajectoryLog) else list(logs)
     if window_steps < 2:
@@ -406,7 +403,8 @@ def trajectory_problem(params: DashParams, logs, names, window_steps: int = WIND
     if len({lg.dt for lg in logs}) != 1:
         raise ValueError("every log must have the same dt")
     cfg = contact.ContactConfig(rho=1e-2) if contact_config is None else contact_config
-    tau0 = sim.MOTOR_TIME_CONSTANT if motor_time_constant is None else motor_time_constant
+    tau0 = (actuation.MOTOR_TIME_CONSTANT if motor_time_constant is None
+            else motor_time_constant)
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     P, W, dt = len(names), window_steps, logs[0].dt
     uses_rotors = any(n in INPUT_PARAMETERS for n in names)
@@ -498,7 +496,8 @@ def fit_trajectory(params: DashParams, logs, names=("mass_scale", "spring_stiffn
                    window_steps: int = WINDOW_STEPS, iterations: int = ITERATIONS,
                    contact_config=None,
                    motor_time_constant: float | None = None,
-                   prior_sigma: dict | None = None, progress=None) -> TrajectoryFit:
+                   prior_sigma: dict | None = None, progress=None,
+                   solver: str = "lm") -> TrajectoryFit:
     """Fit the named parameters (`TRAJECTORY_PARAMETERS`) to logs (a `TrajectoryLog` or
     a list of them) by minimising the multi-step prediction error of the contact model
     (multiple shooting).
@@ -524,9 +523,16 @@ def fit_trajectory(params: DashParams, logs, names=("mass_scale", "spring_stiffn
     bounds. The covariance of theta is the inverse of the reduced Gauss-Newton Hessian
     at the optimum (start states marginalised), scaled by the residual variance when
     that exceeds 1 (noise levels that were too low). motor_time_constant: the nominal
-    rotor lag [s] (default `sim.MOTOR_TIME_CONSTANT`). progress(i, cost) after each
-    iteration. Every array in float64 if x64 is on."""
+    rotor lag [s] (default `actuation.MOTOR_TIME_CONSTANT`). progress(i, cost) after each
+    iteration. Every array in float64 if x64 is on.
+
+    solver "lbfgs" replaces Levenberg-Marquardt by optax's L-BFGS on the same cost
+    (gradient by reverse mode through the rollout; theta projected on its bounds after
+    each step; `LBFGS_STEPS_PER_ITERATION` steps per iteration), for comparison: it
+    needs no Jacobians but many more steps (benchmarks/sysid_trajectory.py)."""
     _validate_names(names)
+    if solver not in ("lm", "lbfgs"):
+        raise ValueError(f"solver must be 'lm' or 'lbfgs', got {solver!r}")
     prob = trajectory_problem(params, logs, names, window_steps, contact_config,
                               motor_time_constant, prior_sigma)
     dtype = prob.Y.dtype
@@ -605,7 +611,10 @@ def fit_trajectory(params: DashParams, logs, names=("mass_scale", "spring_stiffn
     history = [float(cost(S0, theta))]
     evaluations = 1
     rms_before = float(jnp.sqrt(jnp.mean(prob.residuals(S0, theta)[0] ** 2)))
-    for i in range(iterations):
+    if solver == "lbfgs":
+        S0, theta, more = _lbfgs(prob, S0, theta, iterations, history, progress)
+        evaluations += more
+    for i in range(iterations if solver == "lm" else 0):
         for _ in range(8):  # raise the damping until the step lowers the cost
             S_try, th_try = lm_step(S0, theta, lam)
             c = float(cost(S_try, th_try))
@@ -625,6 +634,50 @@ def fit_trajectory(params: DashParams, logs, names=("mass_scale", "spring_stiffn
     cov = np.asarray(covariance(S0, theta)) * variance
     return _result(params, prob, theta, cov, history, rms_before,
                    float(jnp.sqrt(jnp.mean(r**2))), evaluations)
+
+
+LBFGS_STEPS_PER_ITERATION = 10
+
+
+def _lbfgs(prob: _Problem, S0, theta, iterations, history, progress):
+    """optax L-BFGS on (theta, the start states' tangent offsets); appends the cost after
+    each iteration to history. Returns (S0, theta, cost evaluations)."""
+    Y0, P = prob.Y[:, 0], theta.shape[0]
+
+    def split(z):
+        d = z[P:].reshape(Y0.shape[0], state.NDX)
+        return jax.vmap(state.retract)(Y0, d), jnp.clip(z[:P], -prob.bound, prob.bound)
+
+    def loss(z):
+        return prob.cost(*split(z))
+
+    opt = optax.lbfgs()
+    value_and_grad = optax.value_and_grad_from_state(loss)
+
+    @jax.jit
+    def run(z, opt_state):
+        def body(carry, _):
+            z, st = carry
+            value, grad = value_and_grad(z, state=st)
+            updates, st = opt.update(grad, st, z, value=value, grad=grad, value_fn=loss)
+            z = optax.apply_updates(z, updates)
+            return (z.at[:P].set(jnp.clip(z[:P], -prob.bound, prob.bound)), st), value
+
+        (z, opt_state), _ = jax.lax.scan(body, (z, opt_state), None,
+                                         length=LBFGS_STEPS_PER_ITERATION)
+        return z, opt_state, loss(z)
+
+    z = jnp.concatenate([theta, jnp.zeros(Y0.size, theta.dtype)])
+    opt_state = opt.init(z)
+    for i in range(iterations):
+        z, opt_state, c = run(z, opt_state)
+        history.append(float(c))
+        if progress is not None:
+            progress(i, history[-1])
+    S0, theta = split(z)
+    # each L-BFGS step evaluates the cost and its gradient at least once (more in its
+    # line search): a lower bound on the evaluations
+    return S0, theta, iterations * LBFGS_STEPS_PER_ITERATION
 
 
 def _result(params, prob: _Problem, theta, cov, history, rms_before, rms_after,
@@ -701,35 +754,6 @@ def prediction_error(params: DashParams, logs, horizon: float = PREDICTION_HORIZ
            "whitened_rms": np.sqrt(np.mean(np.asarray(r) ** 2, (1, 2)))}
     out["median"] = {k: float(np.median(v)) for k, v in out.items()}
     out["windows"], out["horizon_s"] = int(r.shape[0]), steps * logs[0].dt
-    return out
-
-
-def load_trajectory_logs(paths, ground=None) -> list[TrajectoryLog]:
-    """`TrajectoryLog`s from files: .npz (a `sim.SimResult` as `dash-jax hop` and the
-    other scenario commands save it) or .jsonl (a `dash-jax deploy` log: the attitude
-    records' assembled states, the speed sent and the vanes sent). The terrain is flat
-    ground at height 0 (`ground` replaces it): a log's contacts are the foot's on the
-    floor; the strips the traverse flies over are never touched."""
-    from dash_jax import scenarios, sim, terrain
-    from dash_jax.deploy import log as deploy_log
-
-    ground = terrain.flat(0.0) if ground is None else ground
-    out = []
-    for path in paths:
-        if path.endswith(".npz"):
-            result = sim.SimResult.load(path)
-        elif path.endswith(".jsonl"):
-            data = deploy_log.read(path)
-            sc = scenarios.SCENARIOS[data.header["scenario"]](
-                deploy_log.header_params(data.header))
-            result = deploy_log.to_result(data, sc.task, data.header["mpc_dt"])
-        else:
-            raise ValueError(f"{path}: a log is a .npz (simulation result) or a .jsonl "
-                             "(deploy log)")
-        out.append(TrajectoryLog.from_result(result, ground))
-    if len({lg.dt for lg in out}) > 1:
-        raise ValueError(f"the logs have different sample periods "
-                         f"{sorted({lg.dt for lg in out})}: identify each rate apart")
     return out
 
 
