@@ -2,6 +2,8 @@
 
     python benchmarks/montecarlo_baseline.py --trials 200            # LCP plant
     python benchmarks/montecarlo_baseline.py --trials 50 --plant mjx # MJX plant
+    python benchmarks/montecarlo_baseline.py --trials 50 --plant mujoco  # MuJoCo (C),
+                                                     # trials one by one (no GPU needed)
     python benchmarks/montecarlo_baseline.py --smoke                  # 2 short trials
     python benchmarks/montecarlo_baseline.py --controller baseline    # the loop before
                                                                       # issue 13's levers
@@ -36,7 +38,7 @@ from _timing import add_output_args, output_dir, write  # noqa: E402
 
 from dash_jax import montecarlo, plants  # noqa: E402
 
-KINDS = {"lcp": plants.LCPPlant, "mjx": plants.MJXPlant}
+KINDS = {"lcp": plants.LCPPlant, "mjx": plants.MJXPlant, "mujoco": plants.MuJoCoPlant}
 # the controller and loop options of each --controller choice
 CONTROLLERS = {"current": ({}, {}),
                "baseline": ({"compensate_delay": False}, {"rotor_lead": 0.0})}

@@ -27,8 +27,9 @@ every host unless each gets its own seeds (host i: `seed` + i * `trials`), and t
 reports are pooled by hand (no `jax.distributed.initialize()` needed). On a CPU trials
 run in batches of 4 by default: a batch of 25 stalled XLA's CPU thread pool (both
 intra-op threads waiting inside the vmapped LU solves, no progress for minutes), while
-batches of 3 and 4 ran. Each trial's traces become a `sim.SimResult`; success means
-every acceptance check of the scenario (`scenarios.check`, "no crash" included) passes.
+batches of 3 and 4 ran. A plant that steps on the host (MuJoCo C) runs its trials one
+after another instead, with one compiled controller tick. Each trial's traces become a
+`sim.SimResult`; success means every acceptance check of the scenario (`scenarios.check`, "no crash" included) passes.
 """
 
 from __future__ import annotations
@@ -223,8 +224,8 @@ class Runner:
         if not self.devices:
             raise ValueError(f"devices must name at least one device, got {devices!r}")
         if not config.plant_kind.jittable:
-            raise ValueError("the Monte Carlo needs a jittable plant (lcp or mjx); run "
-                             "MuJoCo (C) trials one by one with --replay")
+            raise ValueError("a batch needs a jittable plant (lcp or mjx); `run` steps "
+                             "MuJoCo (C) trials one by one")
         self.controller, self.config, self.ticks = controller, config, ticks
         run = sim.make_run(controller, config, ticks)
 
@@ -292,6 +293,9 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     ticks = int(round(duration / controller.config.dt))
     params = (DashParams.default() if params is None else params).astype(dtype)
     plant_params = None if plant_params is None else plant_params.astype(dtype)
+    if not config.plant_kind.jittable:
+        return _run_host(name, trials, seed, duration, config, controller, dist, out_dir,
+                         progress, dtype, params, plant_params)
     runner = Runner(controller, config, ticks, devices)
     cpu = runner.devices[0].platform == "cpu"
     batch = batch or (4 if cpu else 256) * len(runner.devices)
@@ -314,6 +318,28 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
             results.append(evaluate(name, t, sc, res))
         rep = report(name, results, duration, dist, config, time.perf_counter() - start,
                      runner.devices)
+        if out_dir is not None:
+            write_report(rep, out_dir)
+        if progress is not None:
+            progress(len(results), trials, rep)
+    return rep
+
+
+def _run_host(name, trials, seed, duration, config, controller, dist, out_dir, progress,
+              dtype, params, plant_params) -> dict:
+    """`run` on a plant that steps on the host (MuJoCo C): the trials one after another
+    through `sim.simulate` with one shared tick (`sim.make_host_tick`), each with the
+    draws, conditions and noise key of its seed, as a batch would give it."""
+    tick = sim.make_host_tick(controller, config)
+    results, start = [], time.perf_counter()
+    for s in range(seed, seed + trials):
+        trial = draw(s, name, duration, dist)
+        sc, pl, cond, x0 = build(trial, name, duration, params, dtype, plant_params)
+        result = sim.simulate(controller, sc.task, pl, x0, duration, config, seed=s,
+                              tick_fn=tick, conditions=cond)
+        results.append(evaluate(name, trial, sc, result))
+        rep = report(name, results, duration, dist, config, time.perf_counter() - start,
+                     jax.local_devices()[:1])
         if out_dir is not None:
             write_report(rep, out_dir)
         if progress is not None:

@@ -45,3 +45,24 @@ def test_controller_and_loop_options_override():
     assert cli._montecarlo_config(args).rotor_lead == 0.0
     with pytest.raises(ValueError, match="actuation_latency"):
         cli.mpc_config(_parsed(["hop", "--latency-estimate-ms", "40"]))
+
+
+def test_parameter_files_set_the_model_and_the_plant(tmp_path):
+    import dataclasses
+
+    from dash_jax import DashParams
+
+    model = dataclasses.replace(DashParams.default(), spring_stiffness=1234.0)
+    robot = dataclasses.replace(DashParams.default(), body_mass=3.5)
+    model.save(str(tmp_path / "model.json"))
+    robot.save(str(tmp_path / "robot.json"))
+    args = _parsed(["montecarlo", "hop", "--params", str(tmp_path / "model.json"),
+                    "--plant-params", str(tmp_path / "robot.json"),
+                    "--plant-spring-scale", "0.5"])
+    loaded = cli.model_params(args)
+    assert float(loaded.spring_stiffness) == 1234.0
+    plant = cli.plant_params(args, loaded)
+    assert float(plant.body_mass) == 3.5
+    assert float(plant.spring_stiffness) == pytest.approx(0.5 * 1500.0)
+    assert float(cli.model_params(_parsed(["hop"])).spring_stiffness) == float(
+        DashParams.default().spring_stiffness)

@@ -125,3 +125,16 @@ def test_bad_arguments(params):
     with pytest.raises(ValueError, match="trials"):
         montecarlo.run("hop", 0)
     assert set(scenarios.DURATIONS) == set(scenarios.SCENARIOS)
+
+
+def test_host_plant_runs_trials_one_by_one():
+    """MuJoCo (C) steps on the host: `run` takes its trials one after another with the
+    draws of their seeds, and reports them as a batch would."""
+    from dash_jax import plants
+
+    config = montecarlo.loop_config(plant_kind=plants.MuJoCoPlant())
+    rep = montecarlo.run("hop", 2, seed=5, duration=0.3, config=config, controller=SMALL)
+    assert [r["seed"] for r in rep["results"]] == [5, 6]
+    assert rep["trials"] == 2 and rep["results"][0]["factors"] == montecarlo.draw(
+        5, "hop", 0.3, montecarlo.Distributions()).factors
+    assert all(np.isfinite(r["metrics"]["max_tilt_deg"]) for r in rep["results"])

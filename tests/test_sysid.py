@@ -195,3 +195,44 @@ def test_trajectory_fit_rejects_bad_input(params):
     with pytest.raises(ValueError, match="prior_sigma"):
         sysid.fit_trajectory(params, log, ("mass_scale",), window_steps=4,
                              prior_sigma={"friction": 0.1})
+
+
+def test_identify_command_writes_a_parameter_file_the_commands_load(params, tmp_path,
+                                                                    bounce_log):
+    """`dash-jax identify LOG --out DIR`: params.json (DashParams.load, --params of the
+    scenario commands), identify.json with the table and the prediction error before
+    and after, the plot."""
+    import json
+
+    from dash_jax import DashParams, cli, sim
+
+    truth, _, _, log = bounce_log
+    n = log.X.shape[0]
+    zeros = np.zeros(n)
+    result = sim.SimResult(
+        t=np.arange(1, n + 1) * log.dt, X=log.X, thrust=np.r_[log.U[0, 0], log.U[:, 0]],
+        vanes=np.zeros((n, 4)), mode=zeros.astype(np.int32),
+        step_status=zeros.astype(np.int32), body_clearance=zeros + 1.0, energy=zeros,
+        reference=np.zeros((n, 3)), reference_velocity=np.zeros((n, 3)),
+        status=np.zeros(1, np.int32), solver_status=np.zeros(1, np.int32),
+        iterations=np.ones(1), cost=np.zeros(1), solve_time=np.zeros(1),
+        predicted_contact=np.zeros((1, 2), np.int32), keep_out=np.zeros((n, 0)),
+        obstacles=np.zeros((0, 7)), thrust_min=float(params.thrust_min),
+        plant_dt=log.dt, mpc_dt=0.03,
+        speed_command=np.r_[log.speed_command[0], log.speed_command])
+    path = str(tmp_path / "bounce.npz")
+    result.save(path)
+    out = tmp_path / "id"
+    assert cli.main(["identify", path, "--out", str(out), "--names", "mass_scale",
+                     "spring_stiffness", "--iterations", "4", "--quiet"]) == 0
+    fitted = DashParams.load(str(out / "params.json"))
+    # 4 % off: the force scale is free here (c1 + c2 nominal, 5 % above the truth's)
+    assert abs(float(fitted.total_mass / truth.total_mass) - 1) < 0.1
+    assert abs(float(fitted.total_mass / truth.total_mass) - 1) < abs(
+        float(params.total_mass / truth.total_mass) - 1)
+    report = json.loads((out / "identify.json").read_text())
+    assert report["prediction_after"]["position_rms"] < report["prediction_before"][
+        "position_rms"]
+    assert (out / "prediction_error.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="a log is a .npz"):
+        cli.main(["identify", str(tmp_path / "log.csv"), "--out", str(out)])
