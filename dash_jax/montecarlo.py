@@ -29,7 +29,8 @@ run in batches of 4 by default: a batch of 25 stalled XLA's CPU thread pool (bot
 intra-op threads waiting inside the vmapped LU solves, no progress for minutes), while
 batches of 3 and 4 ran. A plant that steps on the host (MuJoCo C) runs its trials one
 after another instead, with one compiled controller tick. Each trial's traces become a
-`sim.SimResult`; success means every acceptance check of the scenario (`scenarios.check`, "no crash" included) passes.
+`sim.SimResult`; success means every acceptance check of the scenario
+(`scenarios.check`, "no crash" included) passes.
 """
 
 from __future__ import annotations
