@@ -47,7 +47,7 @@ def main(argv=None):
     logs = []
     for i, (name, duration) in enumerate(LOGS):
         d = 1.0 if args.smoke else duration
-        result = closed_loop(PLANT, name, d, None, plants.LCPPlant(), sim.MOTOR_TIME_CONSTANT,
+        result = closed_loop(PLANT, name, d, plants.LCPPlant(), sim.MOTOR_TIME_CONSTANT,
                              controller)
         logs.append(noisy(sysid.TrajectoryLog.from_result(result, terrain.flat(0.0)), i))
     t0 = time.perf_counter()

@@ -9,9 +9,10 @@ Writes benchmarks/results/sysid_trajectory_<backend>.json with three parts:
 - lcp: a robot that differs from the model (`TRUTH`: 6 % heavier, spring 15 % softer,
   c1 + c2 4 % weaker, friction 0.6 for 0.8, rotors lagging 40 ms for 30 ms) hops 10 s
   in place and flies 10 s at 0.5 m/s under the nominal controller on the LCP plant, with
-  the rotor lag in the loop, and one 2 s maneuver that informs the friction (started
-  standing with 1 m/s forward: the foot slides; hopping and flight never load the
-  friction cone to its edge). The logs get motion-capture and IMU noise
+  the rotor lag in the loop, and a 0.8 s drop test that informs the friction
+  (`drop_test`: the foot lands with 1.8 m/s forward and slides; hopping and flight
+  never load the friction cone to its edge, and a closed-loop start with that speed
+  lifts off at once). The logs get motion-capture and IMU noise
   (`sysid.LOG_NOISE`). The fit starts from the nominal model with c1, c2 from the
   thrust stand (the truth's, 0.5 % off, prior 1 %: the trajectory alone cannot tell the
   scale of the forces, see `sysid.PRIOR_SIGMA`) and reports per parameter the truth, the
@@ -46,7 +47,18 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
 
-from dash_jax import DashParams, contact, mpc, plants, scenarios, sim, state, sysid, terrain  # noqa: E402,E501
+from dash_jax import (  # noqa: E402
+    DashParams,
+    contact,
+    dynamics,
+    mpc,
+    plants,
+    scenarios,
+    sim,
+    state,
+    sysid,
+    terrain,
+)
 
 NOMINAL = DashParams.default()
 TRUTH = dataclasses.replace(
@@ -59,23 +71,46 @@ STAND_ERROR = 1.005  # the stand's c1 + c2 over the truth's
 STAND_PRIOR = {"thrust_scale": 0.01}
 NAMES = ("mass_scale", "spring_stiffness", "spring_damping", "friction", "c4",
          "thrust_scale", "motor_time_constant")
-# (scenario, duration [s], start velocity) of the LCP logs
-LCP_LOGS = (("hop", 10.0, None), ("fly", 10.0, None), ("slide", 2.0, (1.0, 0.0, 0.0)))
+# (scenario, duration [s]) of the LCP plant's closed-loop logs
+LCP_LOGS = (("hop", 10.0), ("fly", 10.0))
+# the drop test that informs the friction: released 0.25 m above standing height with
+# DROP_SPEED forward and the rotors commanded at 60 % of the weight, logged DROP_TIME
+DROP_SPEED, DROP_TIME = 1.8, 0.8  # [m/s], [s]
 PARTS = ("lcp", "gradients", "mujoco")
 
 
-def closed_loop(plant_params, name, duration, start_velocity, kind, tau, controller):
-    """A `sim.SimResult` of the nominal controller on a plant of plant_params (slide:
-    the hop scenario started with a forward velocity)."""
-    scenario = "hop" if name == "slide" else name
-    kwargs = {"duration": duration}
-    if start_velocity is not None:
-        kwargs["start_velocity"] = start_velocity
-    sc = scenarios.SCENARIOS[scenario](NOMINAL, **kwargs)
+def closed_loop(plant_params, name, duration, kind, tau, controller):
+    """A `sim.SimResult` of the nominal controller on a plant of plant_params."""
+    sc = scenarios.SCENARIOS[name](NOMINAL, duration=duration)
     pl = plants.plant(plant_params, sc.plant.terrain)
     config = sim.SimConfig(plant_kind=kind, motor_time_constant=tau,
                            rotor_lead=sim.MOTOR_TIME_CONSTANT)
     return sim.simulate(controller, sc.task, pl, sc.x0, duration, config)
+
+
+def drop_test(truth, tau, duration=DROP_TIME, dt=0.005):
+    """The `sysid.TrajectoryLog` (noise-free) of a drop test of the robot `truth` on the
+    LCP plant: the foot lands at 2.2 m/s down and DROP_SPEED forward, more than the
+    friction cone holds (0.6 of 0.8 here), so the foot slides while the spring is
+    loaded. Open loop: what a bench test does by hand (no controller to keep it up)."""
+    n = int(round(duration / dt))
+    weight = float(NOMINAL.total_mass * NOMINAL.gravity)
+    command = np.full(n, np.sqrt(0.6 * weight / float(NOMINAL.thrust_coefficient)))
+    thrust = sysid.rotor_thrust(truth, jnp.asarray(command), tau, dt)
+    U = jnp.column_stack([thrust, jnp.zeros((n, 4))])
+    ground = terrain.flat(0.0)
+    x0 = state.make_state((0.0, 0.0, float(dynamics.standing_height(truth)) + 0.25),
+                          velocity=(DROP_SPEED, 0.0, 0.0))
+
+    def body(x, u):
+        x1 = contact.actuated_step(truth, x, u, dt, ground)[0]
+        return x1, x1
+
+    X = jax.jit(lambda x, us: jax.lax.scan(body, x, us)[1])(x0, U)
+    X = np.concatenate([np.asarray(x0)[None], np.asarray(X)])
+    # the logged thrust column is the model's inversion of the command (not used)
+    logged = np.column_stack([0.6 * weight * np.ones(n), np.zeros((n, 4))])
+    return sysid.TrajectoryLog(X, logged, dt, ground, command)
 
 
 def noisy(log, seed):
@@ -123,9 +158,9 @@ def part_lcp(args, logs, stand):
 def part_gradients(args, logs, stand):
     names = ("mass_scale", "spring_stiffness", "spring_damping", "friction",
              "motor_time_constant")
-    data = [logs["hop"], logs["slide"]]
+    data = [logs["hop"], logs["drop"]]
     truth = truth_values(TRUTH, TRUTH_TAU)
-    out = {"names": list(names), "logs": ["hop", "slide"]}
+    out = {"names": list(names), "logs": ["hop", "drop"]}
     for label, rho in (("relaxed", 1e-2), ("exact", 0.0)):
         t0 = time.perf_counter()
         fit = sysid.fit_trajectory(stand, data, names, iterations=args.iterations,
@@ -157,7 +192,7 @@ def part_gradients(args, logs, stand):
 def part_mujoco(args, controller):
     logs, scale = [], 1.0 if not args.smoke else 0.05
     for name, duration in (("hop", 10.0), ("fly", 8.0)):
-        result = closed_loop(MUJOCO_TRUTH, name, max(1.0, duration * scale), None,
+        result = closed_loop(MUJOCO_TRUTH, name, max(1.0, duration * scale),
                              plants.MuJoCoPlant(), TRUTH_TAU, controller)
         logs.append(sysid.TrajectoryLog.from_result(result, terrain.flat(0.0)))
     before = sysid.prediction_error(NOMINAL, logs)
@@ -202,20 +237,21 @@ def main(argv=None):
             print(f"keeping {sorted(kept)} from {earlier}", flush=True)
     logs = {}
     if {"lcp", "gradients"} & set(args.parts):
-        for i, (name, duration, v0) in enumerate(LCP_LOGS):
+        for i, (name, duration) in enumerate(LCP_LOGS):
             d = 1.0 if args.smoke else duration
             t0 = time.perf_counter()
             cached = args.logs and os.path.join(args.logs, f"{name}_{d:g}s.npz")
             if cached and os.path.exists(cached):
                 result = sim.SimResult.load(cached)
             else:
-                result = closed_loop(TRUTH, name, d, v0, plants.LCPPlant(), TRUTH_TAU,
+                result = closed_loop(TRUTH, name, d, plants.LCPPlant(), TRUTH_TAU,
                                      controller)
                 if cached:
                     os.makedirs(args.logs, exist_ok=True)
                     result.save(cached)
             logs[name] = noisy(sysid.TrajectoryLog.from_result(result, terrain.flat(0.0)), i)
             print(f"{name}: {d:.0f} s logged in {time.perf_counter() - t0:.0f} s", flush=True)
+        logs["drop"] = noisy(drop_test(TRUTH, TRUTH_TAU), len(LCP_LOGS))
     for part in args.parts:
         t0 = time.perf_counter()
         out[part] = {"lcp": lambda: part_lcp(args, logs, stand),
