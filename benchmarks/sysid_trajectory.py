@@ -19,7 +19,8 @@ Writes benchmarks/results/sysid_trajectory_<backend>.json with three parts:
   estimate, its one-sigma uncertainty and which logs inform it (the sigma from each log
   alone).
 - gradients: the same fit on the hop and slide logs with the relaxed contact gradient
-  (rho = 1e-2, the default), the exact one (rho = 0), optax's L-BFGS on the relaxed
+  (rho = 1e-2, the default), the exact one (rho = 0), both also on 0.5 s windows
+  (a whole hop per window), optax's L-BFGS on the relaxed
   gradient instead of Levenberg-Marquardt, and Nelder-Mead without gradients (the same
   windows, start states fixed at the logged ones), each with its cost history, cost
   evaluations, wall time and errors. A run of some parts keeps the others of an earlier
@@ -76,6 +77,9 @@ LCP_LOGS = (("hop", 10.0), ("fly", 10.0))
 # the drop test that informs the friction: released 0.25 m above standing height with
 # DROP_SPEED forward and the rotors commanded at 60 % of the weight, logged DROP_TIME
 DROP_SPEED, DROP_TIME = 1.8, 0.8  # [m/s], [s]
+# [samples] the long windows of the gradient comparison: 0.5 s, a whole hop, so each
+# window's start state cannot absorb a touchdown that comes at the wrong time
+LONG_WINDOW = 100
 PARTS = ("lcp", "gradients", "mujoco")
 
 
@@ -161,12 +165,16 @@ def part_gradients(args, logs, stand):
     data = [logs["hop"], logs["drop"]]
     truth = truth_values(TRUTH, TRUTH_TAU)
     out = {"names": list(names), "logs": ["hop", "drop"]}
-    for label, rho in (("relaxed", 1e-2), ("exact", 0.0)):
+    for label, rho, window in (("relaxed", 1e-2, sysid.WINDOW_STEPS),
+                               ("exact", 0.0, sysid.WINDOW_STEPS),
+                               ("relaxed_long_windows", 1e-2, LONG_WINDOW),
+                               ("exact_long_windows", 0.0, LONG_WINDOW)):
         t0 = time.perf_counter()
-        fit = sysid.fit_trajectory(stand, data, names, iterations=args.iterations,
+        fit = sysid.fit_trajectory(stand, data, names, window, iterations=args.iterations,
                                    contact_config=contact.ContactConfig(rho=rho),
                                    prior_sigma=None)
-        out[label] = {"rho": rho, "cost_history": fit.cost_history.tolist(),
+        out[label] = {"rho": rho, "window_steps": window,
+                      "cost_history": fit.cost_history.tolist(),
                       "evaluations": fit.evaluations, "wall_s": time.perf_counter() - t0,
                       "table": table(fit, truth)}
     t0 = time.perf_counter()
