@@ -36,6 +36,7 @@ are in `metrics`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from typing import NamedTuple
@@ -354,13 +355,26 @@ def prepare(config: SimConfig, pl: Plant) -> Plant:
     return pl if prep is None else prep(pl)
 
 
+@functools.lru_cache(maxsize=16)
+def _controller_start(controller: mpc.Controller):
+    """The controller's cold start and first command, jitted once per controller: run
+    eagerly, the warm-start rollout's scan compiled again in every run (15 s a trial of
+    the host plant's Monte Carlo, and compiled code that piled up until LLVM ran out of
+    memory after 65 trials)."""
+
+    def start(task, x0):
+        cstate = controller.init(task, x0)
+        return cstate, controller.command(task.params, cstate.X, cstate.U)
+
+    return jax.jit(start)
+
+
 def initial_carry(controller: mpc.Controller, config: SimConfig, task: task_lib.Task,
                   pl: Plant, x0, seed=0) -> Carry:
     """The loop's state at t = 0: the plant at x0 (also its whole state history), the
     actuators at the controller's first command, a cold controller."""
     x0 = jnp.asarray(x0)
-    cstate = controller.init(task, x0)
-    command = controller.command(task.params, cstate.X, cstate.U)
+    cstate, command = _controller_start(controller)(task, x0)
     act = Actuators(command.motor_speeds[0], command.vane_angles,
                     command.motor_speeds[0], command.motor_speeds[0])
     history = jnp.tile(x0[None], (config.delay_steps() + 1, 1))
