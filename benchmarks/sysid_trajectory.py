@@ -159,12 +159,13 @@ def part_lcp(args, logs, stand):
     return out
 
 
-def part_gradients(args, logs, stand):
+def part_gradients(args, logs, stand, out, save):
+    """Fills `out` fit by fit, calling save() after each (a long part keeps what ran)."""
     names = ("mass_scale", "spring_stiffness", "spring_damping", "friction",
              "motor_time_constant")
     data = [logs["hop"], logs["drop"]]
     truth = truth_values(TRUTH, TRUTH_TAU)
-    out = {"names": list(names), "logs": ["hop", "drop"]}
+    out.update({"names": list(names), "logs": ["hop", "drop"]})
     for label, rho, window in (("relaxed", 1e-2, sysid.WINDOW_STEPS),
                                ("exact", 0.0, sysid.WINDOW_STEPS),
                                ("relaxed_long_windows", 1e-2, LONG_WINDOW),
@@ -177,13 +178,7 @@ def part_gradients(args, logs, stand):
                       "cost_history": fit.cost_history.tolist(),
                       "evaluations": fit.evaluations, "wall_s": time.perf_counter() - t0,
                       "table": table(fit, truth)}
-    t0 = time.perf_counter()
-    fit = sysid.fit_trajectory(stand, data, names, iterations=args.iterations,
-                               solver="lbfgs")
-    out["lbfgs"] = {"rho": 1e-2, "solver": "optax L-BFGS, free start states",
-                    "cost_history": fit.cost_history.tolist(),
-                    "evaluations_at_least": fit.evaluations,
-                    "wall_s": time.perf_counter() - t0, "table": table(fit, truth)}
+        save()
     t0 = time.perf_counter()
     fit = sysid.fit_trajectory_gradient_free(stand, data, names,
                                              evaluations=args.evaluations)
@@ -194,6 +189,14 @@ def part_gradients(args, logs, stand):
                             "evaluations": fit.evaluations,
                             "wall_s": time.perf_counter() - t0,
                             "errors": {n: fit.values[n] / truth[n] - 1 for n in names}}
+    save()
+    t0 = time.perf_counter()
+    fit = sysid.fit_trajectory(stand, data, names, iterations=args.iterations,
+                               solver="lbfgs")
+    out["lbfgs"] = {"rho": 1e-2, "solver": "optax L-BFGS, free start states",
+                    "cost_history": fit.cost_history.tolist(),
+                    "evaluations_at_least": fit.evaluations,
+                    "wall_s": time.perf_counter() - t0, "table": table(fit, truth)}
     return out
 
 
@@ -263,7 +266,9 @@ def main(argv=None):
     for part in args.parts:
         t0 = time.perf_counter()
         out[part] = {"lcp": lambda: part_lcp(args, logs, stand),
-                     "gradients": lambda: part_gradients(args, logs, stand),
+                     "gradients": lambda: part_gradients(
+                         args, logs, stand, out.setdefault("gradients", {}),
+                         lambda: write("sysid_trajectory", out, args)),
                      "mujoco": lambda: part_mujoco(args, controller)}[part]()
         print(f"{part}: {time.perf_counter() - t0:.0f} s", flush=True)
         write("sysid_trajectory", out, args)

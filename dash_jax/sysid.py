@@ -667,7 +667,7 @@ def _lbfgs(prob: _Problem, S0, theta, iterations, history, progress):
                                          length=LBFGS_STEPS_PER_ITERATION)
         return z, opt_state, loss(z)
 
-    z = jnp.concatenate([theta, jnp.zeros(Y0.size, theta.dtype)])
+    z = jnp.concatenate([theta, jnp.zeros(Y0.shape[0] * state.NDX, theta.dtype)])
     opt_state = opt.init(z)
     for i in range(iterations):
         z, opt_state, c = run(z, opt_state)
