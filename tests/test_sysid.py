@@ -192,6 +192,8 @@ def test_trajectory_fit_rejects_bad_input(params):
         sysid.fit_trajectory(params, bad, ("mass_scale",), window_steps=4)
     with pytest.raises(ValueError, match="needs speed_command"):
         sysid.fit_trajectory(params, log, ("thrust_scale",), window_steps=4)
+    with pytest.raises(ValueError, match="solver must be"):
+        sysid.fit_trajectory(params, log, ("mass_scale",), window_steps=4, solver="adam")
     with pytest.raises(ValueError, match="prior_sigma"):
         sysid.fit_trajectory(params, log, ("mass_scale",), window_steps=4,
                              prior_sigma={"friction": 0.1})
