@@ -50,6 +50,7 @@ from _timing import add_output_args, output_dir, write  # noqa: E402
 
 from dash_jax import (  # noqa: E402
     DashParams,
+    actuation,
     contact,
     dynamics,
     mpc,
@@ -106,12 +107,9 @@ def drop_test(truth, tau, duration=DROP_TIME, dt=0.005):
     x0 = state.make_state((0.0, 0.0, float(dynamics.standing_height(truth)) + 0.25),
                           velocity=(DROP_SPEED, 0.0, 0.0))
 
-    def body(x, u):
-        x1 = contact.actuated_step(truth, x, u, dt, ground)[0]
-        return x1, x1
-
-    X = jax.jit(lambda x, us: jax.lax.scan(body, x, us)[1])(x0, U)
-    X = np.concatenate([np.asarray(x0)[None], np.asarray(X)])
+    wrenches = jax.vmap(lambda u: actuation.control_wrench(truth, u))(U)
+    X = np.asarray(jax.jit(lambda x, w: contact.rollout(truth, x, w, dt, ground)[0])(
+        x0, wrenches))
     # the logged thrust column is the model's inversion of the command (not used)
     logged = np.column_stack([0.6 * weight * np.ones(n), np.zeros((n, 4))])
     return sysid.TrajectoryLog(X, logged, dt, ground, command)
