@@ -75,12 +75,9 @@ def bounce_log(params):
     x0 = state.make_state((0.0, 0.0, float(dynamics.standing_height(truth)) + 0.25),
                           velocity=(1.0, 0.0, 0.0))
 
-    def body(x, u):
-        x1 = contact.actuated_step(truth, x, u, dt, ground)[0]
-        return x1, x1
-
-    X = jax.jit(lambda x, us: jax.lax.scan(body, x, us)[1])(x0, jnp.asarray(U))
-    X = np.concatenate([np.asarray(x0)[None], np.asarray(X)])
+    wrenches = jax.vmap(lambda u: actuation.control_wrench(truth, u))(jnp.asarray(U))
+    X = np.asarray(jax.jit(lambda x, w: contact.rollout(truth, x, w, dt, ground)[0])(
+        x0, wrenches))
     rng = np.random.default_rng(0)
     noise = rng.normal(size=(X.shape[0], state.NDX)) * state.tangent(**sysid.LOG_NOISE)
     Xn = np.asarray(jax.vmap(state.retract)(jnp.asarray(X), jnp.asarray(noise)))
