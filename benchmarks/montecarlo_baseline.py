@@ -7,6 +7,7 @@
     python benchmarks/montecarlo_baseline.py --smoke                  # 2 short trials
     python benchmarks/montecarlo_baseline.py --controller baseline    # the loop before
                                                                       # issue 13's levers
+    python benchmarks/montecarlo_baseline.py --iterations 2           # 2 per tick
 
 Runs `montecarlo.run` with the default distributions (`montecarlo.Distributions`) and
 the default controller for each scenario, seeds 0 .. trials - 1, and writes
@@ -80,12 +81,18 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, default=None)
     parser.add_argument("--controller", choices=sorted(CONTROLLERS), default="current")
     parser.add_argument("--reports", default=None, help="folder of the per-trial reports")
+    parser.add_argument("--iterations", type=int, default=None,
+                        help="iLQR iterations per tick (default: MPCConfig's); the label "
+                             "gains _it<N>")
     args = parser.parse_args(argv)
     trials = 2 if args.smoke else args.trials
     mpc_options, loop_options = CONTROLLERS[args.controller]
+    if args.iterations is not None:
+        mpc_options = {**mpc_options, "iterations": args.iterations}
     config = montecarlo.loop_config(plant_kind=KINDS[args.plant](), **loop_options)
     controller = montecarlo.harness_controller(**mpc_options)
-    label = args.plant + ("" if args.controller == "current" else f"_{args.controller}")
+    label = args.plant + ("" if args.controller == "current" else f"_{args.controller}") + (
+        "" if args.iterations is None else f"_it{args.iterations}")
     args.out = output_dir(args)  # one folder for every write below, smoke runs included
     reports = args.reports or os.path.join(args.out, "montecarlo_reports")
     out = {"plant": args.plant, "trials": trials, "controller": args.controller,

@@ -7,10 +7,16 @@ Writes benchmarks/results/mpc_step_<backend>.json with
 - tick latency of the jitted `Controller.step` (median, p99, iterations per tick),
   replayed on the states of a closed-loop `hop` and `traverse` run, float64 and float32;
 - jit compile time of `Controller.step`, cold and from JAX's persistent compilation
-  cache (two fresh processes sharing a cache folder);
+  cache (two fresh processes sharing a cache folder), and the same through
+  `aot.compiled_step` (the exported tick: the second process neither traces nor
+  compiles);
 - closed-loop simulation speed (simulated seconds per wall second, plant at 5 ms);
 - batched throughput: controllers stepped per second for 1 .. 4096 robots (vmapped; on
-  CPU batches above 256 run as chunks of 256, see contact_step.py).
+  CPU batches above 256 run as chunks of 256, see contact_step.py);
+- executed XLA operations of the compiled `Controller.step` (`_hlo.py`: a figure that
+  does not depend on machine load): the whole tick and one solver iteration (the
+  iteration loop's operations per trip), data-dependent inner loops (Lemke's pivots,
+  the box QP) counted once per entry.
 
 Each of the three programs (the closed-loop tick, `Controller.step`, its vmap) is jitted
 once and shared by both scenarios and every batch size of one chunk. `--smoke`: 0.09 s
@@ -33,6 +39,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _hlo import compiled_ops  # noqa: E402
 from _timing import add_output_args, cast, write  # noqa: E402
 
 from dash_jax import DashParams, metrics, mpc, scenarios, sim  # noqa: E402
@@ -96,18 +103,24 @@ def tick_latency(programs, sc, res, dtype):
             "median_ms_per_iteration": float(np.median(times / np.maximum(iters, 1)) * 1e3)}
 
 
-def compile_time(cache_dir):
-    """Seconds to trace + compile + run one `Controller.step` in a fresh process."""
+def compile_time(cache_dir, exported=False):
+    """Seconds to have a compiled `Controller.step` and run it once in a fresh process:
+    jax.jit (trace, lower, compile), or with exported=True `aot.compiled_step` (its
+    export file and the persistent cache in cache_dir: a second start loads the export
+    and the compiled program, with no tracing)."""
     code = (
         "import time, jax\n"
         "jax.config.update('jax_enable_x64', True)\n"
         f"jax.config.update('jax_compilation_cache_dir', {cache_dir!r})\n"
-        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
-        "from dash_jax import DashParams, mpc, scenarios\n"
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 1.0)\n"
+        "from dash_jax import DashParams, aot, mpc, scenarios\n"
         "p = DashParams.default(); sc = scenarios.hop(p)\n"
-        "c = mpc.Controller(mpc.MPCConfig()); cs = c.init(sc.task, sc.x0)\n"
+        "c = mpc.Controller(mpc.MPCConfig()); cs = jax.jit(c.init)(sc.task, sc.x0)\n"
+        "jax.block_until_ready(cs)\n"
         "t = time.perf_counter()\n"
-        "jax.block_until_ready(jax.jit(c.step)(sc.task, sc.x0, 0.0, cs))\n"
+        + ("step = aot.compiled_step(c, sc.task, sc.x0, cs, "
+           f"{cache_dir!r})[0]\n" if exported else "step = jax.jit(c.step)\n")
+        + "jax.block_until_ready(step(sc.task, sc.x0, 0.0, cs))\n"
         "print(time.perf_counter() - t)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
@@ -158,7 +171,24 @@ def run(args):
         write("mpc_step", results, args)
 
 
+def xla_ops(programs, params):
+    """Executed operations of the compiled float64 `Controller.step` (`_hlo.py`)."""
+    sc = scenarios.hop(params)
+    task = cast(sc.task, jnp.float64)
+    x0 = jnp.asarray(sc.x0, jnp.float64)
+    cs = programs.controller.init(task, x0)
+    ops = compiled_ops(programs.step, task, x0, jnp.asarray(0.0, jnp.float64), cs)
+    per_trip = ops["largest_dynamic_loop_ops_per_trip"]
+    return {"tick": ops["ops_dynamic_loops_once"],
+            "iteration": per_trip[0] if per_trip else None,
+            "dynamic_loops": ops["dynamic_loops"],
+            "largest_dynamic_loop_ops_per_trip": per_trip,
+            "note": "data-dependent inner loops counted at one trip per entry"}
+
+
 def _run(programs, params, results, duration, sizes, skip_compile, dtypes):
+    results["xla_ops_float64"] = xla_ops(programs, params)
+    print("xla ops", results["xla_ops_float64"], flush=True)
     loops = {}
     for i, name in enumerate(("hop", "traverse")):
         sc, res, info = closed_loop(programs, params, name, duration, compiled=i > 0)
@@ -172,7 +202,12 @@ def _run(programs, params, results, duration, sizes, skip_compile, dtypes):
         with tempfile.TemporaryDirectory() as cache:
             cold = compile_time(cache)
             warm = compile_time(cache)
-        results["compile_s"] = {"cold": cold, "persistent_cache": warm}
+        with tempfile.TemporaryDirectory() as cache:
+            export_cold = compile_time(cache, exported=True)
+            export_warm = compile_time(cache, exported=True)
+        results["compile_s"] = {"cold": cold, "persistent_cache": warm,
+                                "aot_export_cold": export_cold,
+                                "aot_export_and_persistent_cache": export_warm}
         print("compile", results["compile_s"], flush=True)
     sc, res = loops["hop"]
     for dtype in dtypes:

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import itertools
 import math
 import numbers
@@ -516,20 +517,29 @@ def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, p
         gaps = gaps_from_values(problem, x0, s.X, F)
         terms = cost_terms(problem, s.X, s.U, data, lam, penalty)
 
+        def backward(mu):
+            return _backward(A, B, terms, gaps, s.U, lower, upper, mu, s.k,
+                             config.box_iterations, boxed)
+
+        # the backward pass at s.mu, then at mu * mu_factor while a Quu is not positive
+        # definite: one loop, so the pass is traced (and compiled) once
         def try_mu(carry):
-            mu, _ = carry
-            bw = _backward(A, B, terms, gaps, s.U, lower, upper, mu, s.k,
-                           config.box_iterations, boxed)
-            return jnp.where(bw.ok, mu, mu * config.mu_factor), bw
+            mu, _, _ = carry
+            bw = backward(mu)
+            return jnp.where(bw.ok, mu, mu * config.mu_factor), bw, jnp.asarray(True)
 
         def need_more(carry):
-            mu, bw = carry
-            return (~bw.ok) & (mu < config.mu_max)
+            mu, bw, started = carry
+            return (~started) | ((~bw.ok) & (mu < config.mu_max))
 
-        bw0 = _backward(A, B, terms, gaps, s.U, lower, upper, s.mu, s.k,
-                        config.box_iterations, boxed)
-        mu, bw = jax.lax.while_loop(need_more, try_mu,
-                                    (jnp.where(bw0.ok, s.mu, s.mu * config.mu_factor), bw0))
+        N, nu = s.U.shape
+        ndx = problem.tangent_size
+        zeros = functools.partial(jnp.zeros, dtype=s.X.dtype)
+        bw_none = _Backward(zeros((N, nu, ndx)), zeros((N, nu)), zeros((N + 1, ndx)),
+                            zeros((N + 1, ndx, ndx)), zeros((N, nu)), zeros((N, nu, nu)),
+                            jnp.asarray(False))
+        mu, bw, _ = jax.lax.while_loop(need_more, try_mu,
+                                       (s.mu, bw_none, jnp.asarray(False)))
 
         trials = jax.vmap(lambda a: forward_pass(problem, s.X, s.U, bw.K, bw.k, gaps, a,
                                                  lower, upper, data))(alphas)

@@ -27,7 +27,10 @@ Choices the paper leaves open, made here:
   and so do the augmented-Lagrangian multipliers, which makes the dual update run across
   control ticks. The shifted controls are rolled out from the measured state (single
   shooting: the first iterate has no defects); the previous *state* trajectory is not
-  passed to FDDP as `X_init`, so FDDP's gap closing acts only within a solve.
+  passed to FDDP as `X_init`: tried (shifted, started at the measured state, with 2
+  iterations per tick), it crashed 50 of 50 hop and 47 of 50 fly Monte Carlo trials
+  that the single-shooting start passes or survives (`montecarlo_baseline.py`, LCP
+  plant, seeds 0 to 49), and in the ideal loop it hopped less.
 - Delay compensation: the state a tick receives is `t - state_time` old, and the
   command it computes acts only `MPCConfig.actuation_latency` (an estimate) after the
   tick. The commands that act in between are known (the last two sent, kept in
@@ -381,15 +384,17 @@ class Controller:
         older = jnp.clip(jnp.minimum(switch, t_end) - state_time, 0.0, None)
         newer = jnp.clip(t_end - jnp.maximum(state_time, switch), 0.0, None)
 
-        def advance(x, u, dt):
+        def advance(x, step):
+            u, dt = step
             x_next, info = contact.actuated_step(task.params, x, u, jnp.maximum(dt, 1e-9),
                                                  task.terrain, cfg.contact)
             ok = (dt > 1e-6) & (info.status == contact.StepStatus.OK)
-            return jnp.where(ok, x_next, x)
+            return jnp.where(ok, x_next, x), None
 
-        y = advance(x, cs.sent[1], 0.5 * older)
-        y = advance(y, cs.sent[1], 0.5 * older)
-        y = advance(y, cs.sent[0], newer)
+        # one scan over the three spans: one copy of the step in the compiled program
+        controls = jnp.stack([cs.sent[1], cs.sent[1], cs.sent[0]])
+        spans = jnp.stack([0.5 * older, 0.5 * older, newer])
+        y, _ = jax.lax.scan(advance, x, (controls, spans))
         use = check.usable & state.is_valid(y)
         return jnp.where(use, y, x), jnp.where(use, t_end, jnp.asarray(t, x.dtype))
 

@@ -45,7 +45,8 @@ command that would not be finite is replaced by the fallback one before it is en
 and `protocol.encode_actuators` clips every channel to [-1, 1].
 
 Arming: wait for PX4's heartbeat and a fresh state, compile the controller ahead of time
-(`jax.jit(step).lower(...).compile()`, with the persistent compilation cache), time
+(`aot.compiled_step`: the tick exported once to the compilation-cache folder, then
+loaded without tracing and compiled through the persistent compilation cache), time
 `limits.warmup_ticks` ticks on the live state and refuse to arm when their p99 is over
 limits.tick_budget_ms; then stream setpoints (stopped motors) for more than
 OFFBOARD_PROOF_S, switch PX4 to OFFBOARD, arm, and start the MPC at t = 0.
@@ -65,7 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dash_jax import actuation, attitude, dynamics, quat, scenarios, state
+from dash_jax import actuation, aot, attitude, dynamics, quat, scenarios, state
 from dash_jax.deploy import log as log_lib
 from dash_jax.deploy import protocol
 from dash_jax.deploy.config import DeployConfig
@@ -366,10 +367,9 @@ class Deploy:
         x = jnp.asarray(x, self.dtype)
         self._init = jax.jit(self.controller.init)
         cs = self._init(self.task, x)
-        t = jnp.asarray(0.0, self.dtype)
-        step = jax.jit(self.controller.step).lower(self.task, x, t, cs, t).compile()
+        step, path, loaded = aot.compiled_step(self.controller, self.task, x, cs, cache)
         self.out(f"deploy: controller compiled in {time.perf_counter() - start:.1f} s "
-                 f"(cache {cache})")
+                 f"({'loaded' if loaded else 'exported'} {path})")
         return step, cs
 
     def _warmup(self, step, cs):
