@@ -2,6 +2,7 @@
 
     python benchmarks/mpc_step.py                 # CPU, float64 and float32
     python benchmarks/mpc_step.py --smoke --dtypes float64    # CI: tiny, to a temp folder
+    python benchmarks/mpc_step.py --compile-only              # start-up times only
 
 Writes benchmarks/results/mpc_step_<backend>.json with
 - tick latency of the jitted `Controller.step` (median, p99, iterations per tick),
@@ -151,7 +152,25 @@ def throughput(programs, sc, res, sizes, dtype, out):
     return out
 
 
+def run_compile_only(args):
+    """--compile-only: the four start-up times and the operation counts, to
+    mpc_compile_<backend>.json (the other figures of mpc_step_<backend>.json kept)."""
+    params = DashParams.default()
+    controller = mpc.Controller(mpc.MPCConfig())
+    results = {"xla_ops_float64": xla_ops(Programs.make(controller), params)}
+    with tempfile.TemporaryDirectory() as cache:
+        results["compile_s"] = {"cold": compile_time(cache),
+                                "persistent_cache": compile_time(cache)}
+    with tempfile.TemporaryDirectory() as cache:
+        results["compile_s"]["aot_export_cold"] = compile_time(cache, exported=True)
+        results["compile_s"]["aot_export_and_persistent_cache"] = compile_time(
+            cache, exported=True)
+    write("mpc_compile", results, args)
+
+
 def run(args):
+    if args.compile_only:
+        return run_compile_only(args)
     params = DashParams.default()
     cfg = mpc.MPCConfig()
     duration = args.duration if args.duration is not None else (
@@ -224,6 +243,9 @@ if __name__ == "__main__":
                         help="batch sizes (default 1 16 256 1024 4096; smoke 2)")
     parser.add_argument("--dtypes", nargs="+", choices=("float64", "float32"),
                         default=["float64", "float32"])
+    parser.add_argument("--compile-only", action="store_true",
+                        help="only the start-up times (jit and aot.compiled_step, cold and "
+                             "cached) and the operation counts, to mpc_compile_<backend>.json")
     parser.add_argument("--skip-compile", action="store_true",
                         help="skip the cold / cached compile-time measurement (smoke: "
                              "always skipped)")
