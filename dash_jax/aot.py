@@ -72,9 +72,9 @@ def export_step(controller: mpc.Controller, task, x, t, cs, state_time=None) -> 
 
 
 def load_step(data: bytes, in_leaves: int):
-    """A jitted tick from `export_step`'s bytes: step(task, x, t, cs, state_time) ->
-    (Command, ControllerState, ControlInfo), compiled on its first call (or by
-    `.lower(...).compile()` through `compiled_step`)."""
+    """The `jax.export.Exported` of `export_step`'s bytes (its `.call` takes the tick's
+    flattened inputs; `compiled_step` wraps it); ValueError where it takes another number
+    of input arrays than `in_leaves`."""
     exported = jax.export.deserialize(bytearray(data))
     if len(exported.in_avals) != in_leaves:
         raise ValueError(f"the exported tick takes {len(exported.in_avals)} arrays, these "
