@@ -28,8 +28,8 @@ _TRIP = re.compile(r'"known_trip_count":\{"n":"(\d+)"\}')
 
 @dataclasses.dataclass
 class Count:
-    """ops: executed operations; dynamic_loops: [(loop name, ops per trip, enclosing
-    trips)] of the data-dependent loops (counted at `dynamic_trips` trips each)."""
+    """ops: executed operations; dynamic_loops: [(loop name, ops per trip)] of the
+    data-dependent loops (each counted at `dynamic_trips` trips)."""
 
     ops: int
     dynamic_loops: list
@@ -89,44 +89,31 @@ def _attr(rest: str, key: str):
 def count(text: str, dynamic_trips: int = 1) -> Count:
     """Executed operations of the entry computation of optimised HLO `text`."""
     comps, entry = parse(text)
-    dynamic = []
+    dynamic = {}  # name -> ops per trip, each loop once however often it is entered
 
-    def ops(comp: str, outer: int) -> int:
+    def ops(comp: str) -> int:
         total = 0
         for name, op, rest in comps[comp]:
             if op in FREE:
                 continue
             if op == "while":
-                body = ops(_attr(rest, "body"), 1) + ops(_attr(rest, "condition"), 1)
+                per_trip = ops(_attr(rest, "body")) + ops(_attr(rest, "condition"))
                 trip = _TRIP.search(rest)
-                if trip:
-                    n = int(trip.group(1))
-                    total += n * (ops(_attr(rest, "body"), outer * n)
-                                  + ops(_attr(rest, "condition"), outer * n)) + 1
-                else:
-                    dynamic.append((name, body, outer))
-                    total += dynamic_trips * (ops(_attr(rest, "body"), outer * dynamic_trips)
-                                              + ops(_attr(rest, "condition"),
-                                                    outer * dynamic_trips)) + 1
+                if trip is None:
+                    dynamic.setdefault(name, per_trip)
+                total += (int(trip.group(1)) if trip else dynamic_trips) * per_trip + 1
             elif op == "call":
-                total += ops(_attr(rest, "to_apply"), outer)
+                total += ops(_attr(rest, "to_apply"))
             elif op == "conditional":
                 m = re.search(r"branch_computations=\{([^}]*)\}", rest)
                 names = ([b.strip().lstrip("%") for b in m.group(1).split(",")] if m else
                          [_attr(rest, "true_computation"), _attr(rest, "false_computation")])
-                total += 1 + max(ops(b, outer) for b in names if b)
+                total += 1 + max(ops(b) for b in names if b)
             else:
                 total += 1
         return total
 
-    n = ops(entry, 1)
-    # a loop nested in another is listed once per enclosing evaluation: keep the first
-    seen, loops = set(), []
-    for name, per_trip, outer in dynamic:
-        if name not in seen:
-            seen.add(name)
-            loops.append((name, per_trip, outer))
-    return Count(n, loops)
+    return Count(ops(entry), list(dynamic.items()))
 
 
 def compiled_ops(jitted, *args) -> dict:
@@ -136,7 +123,7 @@ def compiled_ops(jitted, *args) -> dict:
     iteration loop: its figure is the operations of one iteration)."""
     text = jitted.lower(*args).compile().as_text()
     low = count(text, 1)
-    per_trip = sorted((p for _, p, _ in low.dynamic_loops), reverse=True)
+    per_trip = sorted((p for _, p in low.dynamic_loops), reverse=True)
     return {"ops_dynamic_loops_once": low.ops,
             "dynamic_loops": len(low.dynamic_loops),
             "largest_dynamic_loop_ops_per_trip": per_trip[:6]}

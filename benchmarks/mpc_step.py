@@ -152,19 +152,25 @@ def throughput(programs, sc, res, sizes, dtype, out):
     return out
 
 
+def startup_times():
+    """The four start-up times [s]: jax.jit cold and with the persistent cache, and
+    `aot.compiled_step` cold and with its export file and the persistent cache (two
+    fresh processes sharing one cache folder each)."""
+    times = {}
+    for exported, names in ((False, ("cold", "persistent_cache")),
+                            (True, ("aot_export_cold", "aot_export_and_persistent_cache"))):
+        with tempfile.TemporaryDirectory() as cache:
+            for name in names:
+                times[name] = compile_time(cache, exported)
+    return times
+
+
 def run_compile_only(args):
-    """--compile-only: the four start-up times and the operation counts, to
+    """--compile-only: the start-up times and the operation counts, to
     mpc_compile_<backend>.json (the other figures of mpc_step_<backend>.json kept)."""
-    params = DashParams.default()
     controller = mpc.Controller(mpc.MPCConfig())
-    results = {"xla_ops_float64": xla_ops(Programs.make(controller), params)}
-    with tempfile.TemporaryDirectory() as cache:
-        results["compile_s"] = {"cold": compile_time(cache),
-                                "persistent_cache": compile_time(cache)}
-    with tempfile.TemporaryDirectory() as cache:
-        results["compile_s"]["aot_export_cold"] = compile_time(cache, exported=True)
-        results["compile_s"]["aot_export_and_persistent_cache"] = compile_time(
-            cache, exported=True)
+    results = {"xla_ops_float64": xla_ops(Programs.make(controller), DashParams.default()),
+               "compile_s": startup_times()}
     write("mpc_compile", results, args)
 
 
@@ -218,15 +224,7 @@ def _run(programs, params, results, duration, sizes, skip_compile, dtypes):
             results[key] = tick_latency(programs, sc, res, dtype)
             print(key, results[key], flush=True)
     if not skip_compile:
-        with tempfile.TemporaryDirectory() as cache:
-            cold = compile_time(cache)
-            warm = compile_time(cache)
-        with tempfile.TemporaryDirectory() as cache:
-            export_cold = compile_time(cache, exported=True)
-            export_warm = compile_time(cache, exported=True)
-        results["compile_s"] = {"cold": cold, "persistent_cache": warm,
-                                "aot_export_cold": export_cold,
-                                "aot_export_and_persistent_cache": export_warm}
+        results["compile_s"] = startup_times()
         print("compile", results["compile_s"], flush=True)
     sc, res = loops["hop"]
     for dtype in dtypes:
