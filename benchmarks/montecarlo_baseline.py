@@ -56,6 +56,19 @@ def factor_split(rep):
     return dict(sorted(out.items(), key=lambda kv: -abs(kv[1][0] - kv[1][1])))
 
 
+def summary(rep):
+    """The JSON entry of one run's report: rates with 95 % intervals, failed checks,
+    crash reasons, failed seeds, wall time."""
+    crashes = {}
+    for r in rep["results"]:
+        if r["crash_reason"]:
+            crashes[r["crash_reason"]] = crashes.get(r["crash_reason"], 0) + 1
+    return {**{k: rep[k] for k in ("trials", "duration_s", "device", "success_rate",
+                                   "success_ci95", "crash_rate", "crash_ci95",
+                                   "failed_checks", "wall_s")},
+            "crash_reasons": crashes, "failed_seeds": [r["seed"] for r in rep["failed"]]}
+
+
 def earlier_scenarios(args, label, trials):
     """The scenarios of an earlier JSON of this label in the output folder, when it ran
     the same plant, controller and trial count; else {}."""
@@ -108,17 +121,8 @@ def main(argv=None):
         rep = montecarlo.run(name, trials, 0, duration, config, controller,
                              batch=args.batch, out_dir=os.path.join(reports, label),
                              progress=progress)
-        crashes = {}
-        for r in rep["results"]:
-            if r["crash_reason"]:
-                crashes[r["crash_reason"]] = crashes.get(r["crash_reason"], 0) + 1
         out["scenarios"][name] = {
-            k: rep[k] for k in ("trials", "duration_s", "device", "success_rate",
-                                "success_ci95", "crash_rate", "crash_ci95",
-                                "failed_checks", "wall_s")}
-        out["scenarios"][name].update({
-            "crash_reasons": crashes, "failed_seeds": [r["seed"] for r in rep["failed"]],
-            "success_low_vs_high_third_of_each_factor": factor_split(rep)})
+            **summary(rep), "success_low_vs_high_third_of_each_factor": factor_split(rep)}
         write(f"montecarlo_{label}", out, args)
 
 

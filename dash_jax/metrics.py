@@ -44,9 +44,12 @@ def contact_phases(mode, plant_dt: float, min_flight: float = MIN_FLIGHT):
 
 def tilt(X):
     """Angle [rad] between the body z axis and the world z axis, per row of X [T, 15]."""
-    q = state.quaternion(np.asarray(X))
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    return np.asarray(jax.vmap(quat.tilt)(jnp.asarray(q)))
+    return np.asarray(_tilt(jnp.asarray(state.quaternion(np.asarray(X)))))
+
+
+@jax.jit
+def _tilt(q):  # jitted: eager, the Monte Carlo harness spent 6 ms per call dispatching
+    return jax.vmap(quat.tilt)(q / jnp.linalg.norm(q, axis=1, keepdims=True))
 
 
 def injected_effort(thrust, thrust_min: float, plant_dt: float) -> float:
@@ -87,8 +90,7 @@ def crash(X, body_clearance, plant_dt: float) -> dict:
     "crash_time_s" (None if not), "crash_reason" (one of `CRASH_REASONS` or None)}."""
     X = np.asarray(X)
     finite = np.all(np.isfinite(X), axis=1)
-    tilted = np.zeros(X.shape[0], bool)
-    tilted[finite] = tilt(X[finite]) > CRASH_TILT
+    tilted = finite & (tilt(X) > CRASH_TILT)  # a non-finite row's NaN tilt compares False
     touched = ~(np.asarray(body_clearance) > 0.0)
     flags = np.stack([~finite, tilted & finite, touched & finite])  # CRASH_REASONS order
     hit = flags.any(axis=0)
@@ -130,7 +132,7 @@ def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
         "injected_effort_Ns": effort,
         "mean_injected_thrust_N": effort / duration,
         "mean_thrust_N": float(np.mean(result.thrust)),
-        "max_tilt_deg": float(np.degrees(np.max(tilt(X[finite])))) if finite.any()
+        "max_tilt_deg": float(np.degrees(np.max(tilt(X)[finite]))) if finite.any()
         else None,
         "min_body_clearance_m": float(np.nanmin(result.body_clearance)),
         "horizontal_drift_m": float(np.max(np.linalg.norm(err[:, :2], axis=1))),

@@ -91,6 +91,36 @@ class Distributions:
             traverse_lead=(5.2, 5.2), strip_length=(0.3, 0.3))
 
 
+# the factor groups of `factor_arms`: the Distributions fields each one draws
+FACTOR_GROUPS = {
+    "model": ("mass_scale", "inertia_scale", "spring_scale", "damping_scale", "friction",
+              "thrust_scale", "vane_scale"),
+    "timing": ("latency", "state_delay", "motor_time_constant"),
+    "noise": ("noise_max",),
+    "start": ("start_speed", "start_tilt"),
+    "push": ("push_speed",),
+    "command": ("speed", "traverse_lead", "strip_length"),
+}
+
+
+def factor_arms(dist: Distributions | None = None) -> dict[str, Distributions]:
+    """Distributions that isolate each factor group of `dist` (default `Distributions()`):
+    "mean" draws nothing but runs the real loop's known means (the middle of `dist`'s
+    latency and rotor time constant, which the harness's controller and inner loop
+    assume); each of `FACTOR_GROUPS` draws its own fields from `dist` on top of "mean";
+    "all" is `dist`. Run every arm with one controller (`harness_controller(dist)`) and
+    one duration (`default_duration(name, dist)`), so an arm's failures are its group's."""
+    dist = dist or Distributions()
+    mid = lambda r: (0.5 * (r[0] + r[1]),) * 2  # noqa: E731
+    mean = dataclasses.replace(Distributions.nominal(), latency=mid(dist.latency),
+                               motor_time_constant=mid(dist.motor_time_constant))
+    arms = {"mean": mean}
+    for group, fields in FACTOR_GROUPS.items():
+        arms[group] = dataclasses.replace(mean, **{f: getattr(dist, f) for f in fields})
+    arms["all"] = dist
+    return arms
+
+
 # [m] the strip's keep-out reaches this far beyond the strip at ground level
 STRIP_REACH = float(np.sqrt(scenarios.STRIP_RADIUS**2 - scenarios.STRIP_DEPTH**2)
                     - scenarios.STRIP_END)
@@ -239,6 +269,11 @@ class Runner:
     def __call__(self, pl, task, cond, x0, keys):
         """TickLog [B, ticks, ...] of a batch of trials (stacked pytrees, leading axis B),
         the batch sharded over `self.devices` (B padded to a multiple of them)."""
+        return self.fetch(self.dispatch(pl, task, cond, x0, keys))
+
+    def dispatch(self, pl, task, cond, x0, keys):
+        """Start a batch (as `__call__`) and return at once: (logs on the devices, B).
+        The host can build the next batch while the devices run this one."""
         devices = self.devices
         b = keys.shape[0]
         pad = (-b) % len(devices)
@@ -248,9 +283,13 @@ class Runner:
                                 args)
         mesh = jax.sharding.Mesh(np.asarray(devices), ("trials",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
-        args = jax.device_put(args, sharding)
-        logs = jax.device_get(self._batched(*args))
-        return jax.tree.map(lambda a: a[:b], logs)
+        return self._batched(*jax.device_put(args, sharding)), b
+
+    @staticmethod
+    def fetch(started):
+        """The host TickLog [B, ...] of a `dispatch`ed batch (waits for it)."""
+        logs, b = started
+        return jax.tree.map(lambda a: a[:b], jax.device_get(logs))
 
 
 def evaluate(name: str, trial: Trial, sc, result: sim.SimResult) -> dict:
@@ -272,7 +311,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         dist: Distributions | None = None, batch: int | None = None,
         out_dir: str | None = None, progress=None, dtype=jnp.float64,
         params: DashParams | None = None, plant_params: DashParams | None = None,
-        devices=None) -> dict:
+        devices=None, runner: Runner | None = None) -> dict:
     """Run `trials` trials of scenario `name` with seeds seed .. seed + trials - 1.
 
     batch: trials per compiled batch (default: 4 per device on a CPU, see the module
@@ -282,6 +321,8 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     params: the controller's model (default `DashParams.default()`, e.g. identified
     ones from `sysid`); plant_params: the robot the draws perturb (default params).
     devices: the jax devices each batch is sharded over (default every local one).
+    runner: a `Runner` of this controller, config and trial length to reuse (its compiled
+    batch), e.g. across `factor_arms`; default a new one (compiled on its first batch).
     Returns the report (`report`)."""
     if name not in scenarios.SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
@@ -297,11 +338,16 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     if not config.plant_kind.jittable:
         return _run_host(name, trials, seed, duration, config, controller, dist, out_dir,
                          progress, dtype, params, plant_params)
-    runner = Runner(controller, config, ticks, devices)
+    if runner is None:
+        runner = Runner(controller, config, ticks, devices)
+    elif (runner.controller, runner.config, runner.ticks) != (controller, config, ticks):
+        raise ValueError("runner was built for another controller, config or trial length "
+                         f"({runner.ticks} ticks; this run needs {ticks})")
     cpu = runner.devices[0].platform == "cpu"
     batch = batch or (4 if cpu else 256) * len(runner.devices)
     results, start = [], time.perf_counter()
-    for first in range(0, trials, batch):
+
+    def inputs(first):
         seeds = range(seed + first, seed + min(trials, first + batch))
         drawn = [draw(s, name, duration, dist) for s in seeds]
         built = [build(t, name, duration, params, dtype, plant_params) for t in drawn]
@@ -312,8 +358,20 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         cond = _stack([b[2] for b in built])
         x0 = np.stack([b[3] for b in built])
         keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
-        logs = runner(pl, task, cond, x0, keys)
-        for j, (t, (sc, p, _, _)) in enumerate(zip(drawn, built, strict=True)):
+        return drawn, built, (pl, task, cond, x0, keys)
+
+    # pipelined: the next batch is built while the devices run this one (host work per
+    # trial, building the scenario and evaluating its run, is tens of ms)
+    rep, firsts = None, list(range(0, trials, batch))
+    drawn, built, args = inputs(firsts[0])
+    started = runner.dispatch(*args)
+    for i in range(len(firsts)):
+        this_drawn, this_built, this_started = drawn, built, started
+        if i + 1 < len(firsts):
+            drawn, built, args = inputs(firsts[i + 1])
+            started = runner.dispatch(*args)
+        logs = runner.fetch(this_started)
+        for j, (t, (sc, p, _, _)) in enumerate(zip(this_drawn, this_built, strict=True)):
             one = jax.tree.map(lambda a, j=j: a[j], logs)
             res = sim.result_from_logs(one, sc.task, p, config, controller.config.dt)
             results.append(evaluate(name, t, sc, res))

@@ -510,6 +510,10 @@ def traces(params, task: task_lib.Task, X, t):
     return energy, g, p, v
 
 
+# jitted once per trace length: eager, it took 0.2 s of every Monte Carlo trial's host work
+_traces = jax.jit(traces)
+
+
 def obstacle_zones(obstacles: task_lib.Obstacles) -> np.ndarray:
     """(K, 7) [cx, cy, cz, radius, hx, hy, hz] of the active keep-out zones (host)."""
     zones = np.concatenate([np.asarray(obstacles.center),
@@ -524,8 +528,8 @@ def result_from_logs(stack: TickLog, task: task_lib.Task, pl: Plant, config: Sim
     stack = jax.tree.map(np.asarray, stack)
     X = stack.X.reshape(-1, state.NX)
     t = (np.arange(X.shape[0]) + 1) * config.plant_dt
-    energy, _, ref_p, ref_v = jax.device_get(traces(pl.params, task, jnp.asarray(X),
-                                                    jnp.asarray(t)))
+    energy, _, ref_p, ref_v = jax.device_get(_traces(pl.params, task, jnp.asarray(X),
+                                                     jnp.asarray(t)))
     ticks = stack.status.shape[0]
     return SimResult(
         t=t, X=X, thrust=stack.thrust.reshape(-1), vanes=stack.vanes.reshape(-1, 4),

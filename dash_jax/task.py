@@ -157,7 +157,12 @@ def rest_energy(params: DashParams, height, speed=0.0):
     """E [J] of the upright robot with its leg on the extension stop, its base at
     `height` [m] and moving at `speed` [m/s]: the energy target of hover and flight."""
     q, v = state.split(state.make_state((0.0, 0.0, height)))
-    return dynamics.mechanical_energy(params, q, v) + 0.5 * params.total_mass * speed**2
+    return _mechanical_energy(params, q, v) + 0.5 * params.total_mass * speed**2
+
+
+# jitted once: scenarios build tasks on the host per trial, and the eager mass matrix took
+# 34 ms of the Monte Carlo harness's 67 ms per trial (8192 trials: 9 minutes of Python)
+_mechanical_energy = jax.jit(dynamics.mechanical_energy)
 
 
 def hop_energy(params: DashParams, apex: float, ground: float = 0.0):

@@ -47,6 +47,29 @@ def test_build_applies_the_plant_errors_not_the_controllers(params):
         f["strip_length"] / 2)
 
 
+def test_factor_arms_draw_one_group_each():
+    dist = montecarlo.Distributions()
+    arms = montecarlo.factor_arms(dist)
+    assert arms["all"] == dist and set(arms) == {"mean", "all", *montecarlo.FACTOR_GROUPS}
+    mean = montecarlo.draw(5, "traverse", 14.0, arms["mean"]).factors
+    assert mean["latency"] == pytest.approx(0.0075) and mean["state_delay"] == 0.0
+    assert mean["mass_scale"] == 1.0 and np.linalg.norm(mean["push_velocity"]) == 0.0
+    every = [f for fields in montecarlo.FACTOR_GROUPS.values() for f in fields]
+    for group, fields in montecarlo.FACTOR_GROUPS.items():
+        arm = arms[group]
+        for f in every:  # the group's fields come from dist, every other one from "mean"
+            assert getattr(arm, f) == getattr(dist if f in fields else arms["mean"], f)
+    push = montecarlo.draw(5, "traverse", 14.0, arms["push"]).factors
+    assert np.linalg.norm(push["push_velocity"]) > 0 and push["mass_scale"] == 1.0
+
+
+def test_run_refuses_a_runner_of_another_length():
+    runner = montecarlo.Runner(SMALL, montecarlo.loop_config(), ticks=10)
+    with pytest.raises(ValueError, match="runner was built"):
+        montecarlo.run("hop", 1, duration=0.6, config=runner.config, controller=SMALL,
+                       runner=runner)
+
+
 def test_wilson_interval():
     lo, hi = montecarlo.wilson(95, 100)
     assert 0.88 < lo < 0.9 and 0.97 < hi < 0.99

@@ -1,0 +1,72 @@
+"""Which factors fail the controller: the Monte Carlo with each factor group alone.
+
+    python benchmarks/montecarlo_factors.py --trials 256              # LCP plant
+    python benchmarks/montecarlo_factors.py --scenarios hop --arms mean push
+    python benchmarks/montecarlo_factors.py --smoke                   # 2 short trials
+
+For each scenario, runs `montecarlo.run` once per arm of `montecarlo.factor_arms()`:
+"mean" (no draws; the loop's mean latency and rotor lag, which the controller assumes),
+one arm per group of `montecarlo.FACTOR_GROUPS` (model error, timing, noise, start,
+push, command) drawn alone on top of "mean", and "all" (the default distributions).
+Every arm runs the same controller, trial length and seeds 0 .. trials - 1 with one
+compiled batch (`montecarlo.Runner`), so the arms differ by their draws alone. Writes
+benchmarks/results/montecarlo_factors_<plant>_<backend>.json, rewritten after every arm:
+per scenario and arm the success and crash rates with 95 % intervals, the failed
+checks, the crash reasons and the wall time.
+"""
+
+import argparse
+import os
+import sys
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import add_output_args, output_dir, write  # noqa: E402
+from montecarlo_baseline import KINDS, summary  # noqa: E402
+
+from dash_jax import montecarlo  # noqa: E402
+
+
+def main(argv=None):
+    parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    arms = list(montecarlo.factor_arms())
+    parser.add_argument("--trials", type=int, default=256)
+    parser.add_argument("--plant", choices=sorted(KINDS), default="lcp")
+    parser.add_argument("--scenarios", nargs="+", default=["hop", "fly", "traverse"])
+    parser.add_argument("--arms", nargs="+", choices=arms, default=arms)
+    parser.add_argument("--batch", type=int, default=None)
+    args = parser.parse_args(argv)
+    trials = 2 if args.smoke else args.trials
+    args.out = output_dir(args)
+    dist = montecarlo.Distributions()
+    config = montecarlo.loop_config(plant_kind=KINDS[args.plant]())
+    controller = montecarlo.harness_controller(dist)
+    out = {"plant": args.plant, "trials": trials, "arms": {
+        name: {f: getattr(d, f) for g in montecarlo.FACTOR_GROUPS.values() for f in g}
+        for name, d in montecarlo.factor_arms(dist).items() if name in args.arms},
+        "scenarios": {}}
+    for name in args.scenarios:
+        duration = 0.3 if args.smoke else montecarlo.default_duration(name, dist)
+        runner = None
+        if config.plant_kind.jittable:
+            ticks = int(round(duration / controller.config.dt))
+            runner = montecarlo.Runner(controller, config, ticks)
+        out["scenarios"][name] = {}
+        for arm in args.arms:
+            def progress(done, total, rep, arm=arm):
+                print(f"{name} {arm}: {done}/{total} trials, success "
+                      f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
+                      f"{rep['wall_s']:.0f} s", flush=True)
+
+            rep = montecarlo.run(name, trials, 0, duration, config, controller,
+                                 montecarlo.factor_arms(dist)[arm], args.batch,
+                                 progress=progress, runner=runner)
+            out["scenarios"][name][arm] = summary(rep)
+            write(f"montecarlo_factors_{args.plant}", out, args)
+
+
+if __name__ == "__main__":
+    main()
