@@ -22,6 +22,7 @@ Knobs (defaults are `task.Weights.default()` and the traverse reference):
   R       thrust weight                         vane   vane-angle weight
   QE      energy weight                         term   terminal factor
   tatt    terminal factor of roll/pitch and their rates
+  tpos    terminal factor of x-y position   tvel   terminal factor of x-y velocity
   apex    hop apex of the energy target [m]     speed  commanded speed [m/s]
   hold    seconds of position hold before the velocity command
 """
@@ -45,7 +46,6 @@ from _timing import add_output_args, write  # noqa: E402
 
 from dash_jax import (  # noqa: E402
     DashParams,
-    actuation,
     dynamics,
     metrics,
     mpc,
@@ -57,30 +57,13 @@ from dash_jax import (  # noqa: E402
 )
 from dash_jax import task as task_lib  # noqa: E402
 
-DEFAULTS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 8.0, "R": 0.02, "vane": 1.0,
-            "QE": 3.0, "term": 10.0, "tatt": 50.0, "apex": 0.10, "speed": 0.3, "hold": 0.0}
-
-
-def tangent_part(d, name):
-    """The part `name` (one of state.TANGENT_PARTS) of a tangent vector d (14,)."""
-    return np.array(d[getattr(state, f"D_{name.upper()}")], float)
+# the weight knobs (`task.Weights.tuned`) and the reference's
+DEFAULTS = {**task_lib.WEIGHT_KNOBS, "apex": 0.10, "speed": 0.3, "hold": 0.0}
 
 
 def weights(k):
-    """`Weights.default()` with the knobs' values: x-y position and velocity, roll-pitch
-    attitude and rate, thrust and vanes, the terminal factors; yaw, heights and the leg
-    keep their defaults. With the DEFAULTS knobs it is `Weights.default()`."""
-    base = task_lib.Weights.default()
-    parts = {name: tangent_part(base.state, name) for name in state.TANGENT_PARTS}
-    parts["position"][:2] = k["pos"]
-    parts["rotation"][:2] = k["att"]
-    parts["velocity"][:2] = k["vel"]
-    parts["body_rate"][:2] = k["rate"]
-    control = np.full(actuation.NU, k["vane"])  # u = [T_p, alpha_1..4]
-    control[0] = k["R"]
-    roll_pitch = (k["tatt"], k["tatt"], k["term"])
-    terminal = task_lib.terminal_factors(k["term"], rotation=roll_pitch, body_rate=roll_pitch)
-    return task_lib.Weights(state.tangent(**parts), np.asarray(k["QE"]), control, terminal)
+    """`Weights.tuned` with the weight knobs of k (`Weights.default()` at DEFAULTS)."""
+    return task_lib.Weights.tuned(**{n: k[n] for n in task_lib.WEIGHT_KNOBS})
 
 
 def task(params, k, obstacle):
@@ -149,7 +132,7 @@ def main():
         name, _, values = item.partition("=")
         if name not in DEFAULTS:
             raise SystemExit(f"unknown knob {name!r}; knobs: {', '.join(DEFAULTS)}")
-        axes[name] = [float(v) for v in values.split(",")]
+        axes[name] = [float(v) for v in values.split(",")]  # a None default: term's
     combos = [dict(DEFAULTS, **dict(zip(axes, vals, strict=True)))
               for vals in itertools.product(*axes.values())] or [dict(DEFAULTS)]
 

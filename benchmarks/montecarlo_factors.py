@@ -2,6 +2,8 @@
 
     python benchmarks/montecarlo_factors.py --trials 256              # LCP plant
     python benchmarks/montecarlo_factors.py --scenarios hop --arms mean push
+    python benchmarks/montecarlo_factors.py --scenarios hop --arms push \
+        --knobs default tvel=50 tvel=50,att=200                       # weight settings
     python benchmarks/montecarlo_factors.py --smoke                   # 2 short trials
 
 For each scenario, runs `montecarlo.run` once per arm of `montecarlo.factor_arms()`:
@@ -9,10 +11,12 @@ For each scenario, runs `montecarlo.run` once per arm of `montecarlo.factor_arms
 one arm per group of `montecarlo.FACTOR_GROUPS` (model error, timing, noise, start,
 push, command) drawn alone on top of "mean", and "all" (the default distributions).
 Every arm runs the same controller, trial length and seeds 0 .. trials - 1 with one
-compiled batch (`montecarlo.Runner`), so the arms differ by their draws alone. Writes
-benchmarks/results/montecarlo_factors_<plant>_<backend>.json, rewritten after every arm:
-per scenario and arm the success and crash rates with 95 % intervals, the failed
-checks, the crash reasons and the wall time.
+compiled batch (`montecarlo.Runner`), so the arms differ by their draws alone. With
+--knobs, every arm runs once per weight setting (`task.Weights.tuned` knobs, traced, so
+the same compiled batch; "default" is `Weights.default()`), same seeds. Writes
+benchmarks/results/montecarlo_factors_<plant>_<backend>.json (--tag: a suffix),
+rewritten after every arm: per scenario, setting and arm the success and crash rates
+with 95 % intervals, the failed checks, the crash reasons and the wall time.
 """
 
 import argparse
@@ -28,6 +32,21 @@ from _timing import add_output_args, output_dir, write  # noqa: E402
 from montecarlo_baseline import KINDS, summary  # noqa: E402
 
 from dash_jax import montecarlo  # noqa: E402
+from dash_jax import task as task_lib  # noqa: E402
+
+
+def setting(text):
+    """{knob: value} of a --knobs item: "default" or "knob=value,knob=value"."""
+    if text == "default":
+        return {}
+    out = {}
+    for item in text.split(","):
+        name, _, value = item.partition("=")
+        if name not in task_lib.WEIGHT_KNOBS or not value:
+            raise SystemExit(f"--knobs {text!r}: expected knob=value items, knobs "
+                             f"{list(task_lib.WEIGHT_KNOBS)}")
+        out[name] = float(value)
+    return out
 
 
 def main(argv=None):
@@ -38,7 +57,11 @@ def main(argv=None):
     parser.add_argument("--scenarios", nargs="+", default=["hop", "fly", "traverse"])
     parser.add_argument("--arms", nargs="+", choices=arms, default=arms)
     parser.add_argument("--batch", type=int, default=None)
+    parser.add_argument("--knobs", nargs="+", default=["default"],
+                        help='weight settings: "default" or knob=value,... (task.Weights.tuned)')
+    parser.add_argument("--tag", default="", help="suffix of the JSON name")
     args = parser.parse_args(argv)
+    settings = {text: setting(text) for text in args.knobs}
     trials = 2 if args.smoke else args.trials
     args.out = output_dir(args)
     dist = montecarlo.Distributions()
@@ -47,25 +70,28 @@ def main(argv=None):
     out = {"plant": args.plant, "trials": trials, "arms": {
         name: {f: getattr(d, f) for g in montecarlo.FACTOR_GROUPS.values() for f in g}
         for name, d in montecarlo.factor_arms(dist).items() if name in args.arms},
-        "scenarios": {}}
+        "knobs": settings, "scenarios": {}}
     for name in args.scenarios:
         duration = 0.3 if args.smoke else montecarlo.default_duration(name, dist)
         runner = None
         if config.plant_kind.jittable:
             ticks = int(round(duration / controller.config.dt))
             runner = montecarlo.Runner(controller, config, ticks)
-        out["scenarios"][name] = {}
+        out["scenarios"][name] = {text: {} for text in settings}
         for arm in args.arms:
-            def progress(done, total, rep, arm=arm):
-                print(f"{name} {arm}: {done}/{total} trials, success "
-                      f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
-                      f"{rep['wall_s']:.0f} s", flush=True)
+            for text, knobs in settings.items():
+                def progress(done, total, rep, arm=arm, text=text):
+                    print(f"{name} {arm} {text}: {done}/{total} trials, success "
+                          f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
+                          f"{rep['wall_s']:.0f} s", flush=True)
 
-            rep = montecarlo.run(name, trials, 0, duration, config, controller,
-                                 montecarlo.factor_arms(dist)[arm], args.batch,
-                                 progress=progress, runner=runner)
-            out["scenarios"][name][arm] = summary(rep)
-            write(f"montecarlo_factors_{args.plant}", out, args)
+                rep = montecarlo.run(name, trials, 0, duration, config, controller,
+                                     montecarlo.factor_arms(dist)[arm], args.batch,
+                                     progress=progress, runner=runner,
+                                     weights=task_lib.Weights.tuned(**knobs) if knobs
+                                     else None)
+                out["scenarios"][name][text][arm] = summary(rep)
+                write(f"montecarlo_factors_{args.plant}{args.tag}", out, args)
 
 
 if __name__ == "__main__":

@@ -198,14 +198,17 @@ def draw(seed: int, scenario: str, duration: float, dist: Distributions) -> Tria
 
 
 def build(trial: Trial, scenario: str, duration: float, params: DashParams, dtype=float,
-          plant_params: DashParams | None = None):
+          plant_params: DashParams | None = None, weights=None):
     """(Scenario, Plant, Conditions, x0) of a trial: the task keeps `params` (the
     controller's model), the plant gets the drawn errors on top of `plant_params`
-    (default `params`: a robot that differs from its model by the draws alone)."""
+    (default `params`: a robot that differs from its model by the draws alone).
+    weights: the task's cost weights (`task.Weights`; default the scenario's)."""
     f = trial.factors
     kwargs = {"duration": duration}
     kwargs.update({k: f[k] for k in ("speed", "obstacle_x", "strip_length") if k in f})
     sc = scenarios.SCENARIOS[scenario](params, **kwargs)
+    if weights is not None:
+        sc = dataclasses.replace(sc, task=dataclasses.replace(sc.task, weights=weights))
     m, i = f["mass_scale"], f["inertia_scale"]
     params = params if plant_params is None else plant_params
     plant_params = dataclasses.replace(
@@ -311,7 +314,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         dist: Distributions | None = None, batch: int | None = None,
         out_dir: str | None = None, progress=None, dtype=jnp.float64,
         params: DashParams | None = None, plant_params: DashParams | None = None,
-        devices=None, runner: Runner | None = None) -> dict:
+        devices=None, runner: Runner | None = None, weights=None) -> dict:
     """Run `trials` trials of scenario `name` with seeds seed .. seed + trials - 1.
 
     batch: trials per compiled batch (default: 4 per device on a CPU, see the module
@@ -323,7 +326,8 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     devices: the jax devices each batch is sharded over (default every local one).
     runner: a `Runner` of this controller, config and trial length to reuse (its compiled
     batch), e.g. across `factor_arms`; default a new one (compiled on its first batch).
-    Returns the report (`report`)."""
+    weights: every trial's cost weights (`task.Weights`, traced: no recompile; default
+    the scenarios' `Weights.default()`). Returns the report (`report`)."""
     if name not in scenarios.SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
     if trials < 1:
@@ -337,7 +341,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     plant_params = None if plant_params is None else plant_params.astype(dtype)
     if not config.plant_kind.jittable:
         return _run_host(name, trials, seed, duration, config, controller, dist, out_dir,
-                         progress, dtype, params, plant_params)
+                         progress, dtype, params, plant_params, weights)
     if runner is None:
         runner = Runner(controller, config, ticks, devices)
     elif (runner.controller, runner.config, runner.ticks) != (controller, config, ticks):
@@ -350,7 +354,8 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     def inputs(first):
         seeds = range(seed + first, seed + min(trials, first + batch))
         drawn = [draw(s, name, duration, dist) for s in seeds]
-        built = [build(t, name, duration, params, dtype, plant_params) for t in drawn]
+        built = [build(t, name, duration, params, dtype, plant_params, weights)
+                 for t in drawn]
         for _, _, cond, _ in built:
             sim.check_conditions(cond, config, controller.config.dt)
         pl = _stack([sim.prepare(config, b[1]) for b in built])
@@ -385,7 +390,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
 
 
 def _run_host(name, trials, seed, duration, config, controller, dist, out_dir, progress,
-              dtype, params, plant_params) -> dict:
+              dtype, params, plant_params, weights) -> dict:
     """`run` on a plant that steps on the host (MuJoCo C): the trials one after another
     through `sim.simulate` with one shared tick (`sim.make_host_tick`), each with the
     draws, conditions and noise key of its seed, as a batch would give it."""
@@ -393,7 +398,8 @@ def _run_host(name, trials, seed, duration, config, controller, dist, out_dir, p
     results, start = [], time.perf_counter()
     for s in range(seed, seed + trials):
         trial = draw(s, name, duration, dist)
-        sc, pl, cond, x0 = build(trial, name, duration, params, dtype, plant_params)
+        sc, pl, cond, x0 = build(trial, name, duration, params, dtype, plant_params,
+                                 weights)
         result = sim.simulate(controller, sc.task, pl, x0, duration, config, seed=s,
                               tick_fn=tick, conditions=cond)
         results.append(evaluate(name, trial, sc, result))

@@ -68,11 +68,43 @@ class Weights:
         can recover from; without these weights hopping at 0.3 m/s pitches over within
         a few hops (`benchmarks/gait_sweep.py` sweeps them in closed loop).
         """
-        q_x = state.tangent(position=60.0, rotation=(400.0, 400.0, 2.0),
-                            velocity=(8.0, 8.0, 0.0), body_rate=(10.0, 10.0, 0.2))
-        terminal = terminal_factors(10.0, rotation=(50.0, 50.0, 10.0),
-                                    body_rate=(50.0, 50.0, 10.0))
-        return Weights(q_x, np.asarray(3.0), np.array([0.02, 1.0, 1.0, 1.0, 1.0]), terminal)
+        return Weights.tuned()
+
+    @staticmethod
+    def tuned(**knobs) -> Weights:
+        """`default()` with the named knobs (`WEIGHT_KNOBS`, their defaults) replaced:
+        pos, att, rate, vel: x-y position, roll-pitch attitude and rate, x-y velocity
+        weights of Q_x; R, vane: thrust and vane-angle weights; QE: Q_E; term: terminal
+        factor of every other entry; tatt: terminal factor of roll-pitch and their rates;
+        tpos, tvel: terminal factors of x-y position and velocity (None: `term`). Heights,
+        yaw and the leg keep their weights. Weights are traced, so a sweep over knobs
+        shares one compiled controller (benchmarks/gait_sweep.py,
+        benchmarks/montecarlo_factors.py --knobs)."""
+        unknown = set(knobs) - set(WEIGHT_KNOBS)
+        if unknown:
+            raise ValueError(f"Weights.tuned: unknown knobs {sorted(unknown)}; "
+                             f"expected some of {list(WEIGHT_KNOBS)}")
+        k = {**WEIGHT_KNOBS, **knobs}
+        term = k["term"]
+        tpos = term if k["tpos"] is None else k["tpos"]
+        tvel = term if k["tvel"] is None else k["tvel"]
+        q_x = state.tangent(position=(k["pos"], k["pos"], 60.0),
+                            rotation=(k["att"], k["att"], 2.0),
+                            velocity=(k["vel"], k["vel"], 0.0),
+                            body_rate=(k["rate"], k["rate"], 0.2))
+        terminal = terminal_factors(term, rotation=(k["tatt"], k["tatt"], term),
+                                    body_rate=(k["tatt"], k["tatt"], term),
+                                    position=(tpos, tpos, term),
+                                    velocity=(tvel, tvel, term))
+        control = np.full(5, float(k["vane"]))  # u = [T_p, alpha_1..4]
+        control[0] = k["R"]
+        return Weights(q_x, np.asarray(float(k["QE"])), control, terminal)
+
+
+# the knobs of `Weights.tuned` and their values in `Weights.default()`
+WEIGHT_KNOBS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 8.0, "R": 0.02,
+                "vane": 1.0, "QE": 3.0, "term": 10.0, "tatt": 50.0, "tpos": None,
+                "tvel": None}
 
 
 def terminal_factors(base: float = 10.0, energy: float | None = None, **parts):

@@ -45,6 +45,23 @@ def test_reference_path_interpolates_and_holds():
         task_lib.waypoints([0.0, 0.0], [[0, 0, 0], [1, 0, 0]], 1.0)
 
 
+def test_tuned_weights_change_only_their_knobs():
+    base = task_lib.Weights.default()
+    same = task_lib.Weights.tuned(**task_lib.WEIGHT_KNOBS)
+    for a, b in zip(jax.tree.leaves(base), jax.tree.leaves(same), strict=True):
+        np.testing.assert_array_equal(a, b)
+    w = task_lib.Weights.tuned(tvel=50.0, att=200.0)
+    factors = state.tangent(velocity=(50.0, 50.0, 10.0))  # x-y velocity, the rest 1
+    changed = np.flatnonzero(np.asarray(w.terminal) != np.asarray(base.terminal))
+    np.testing.assert_array_equal(changed, np.arange(state.NDX)[state.D_VELOCITY][:2])
+    assert np.asarray(w.terminal)[state.D_VELOCITY][0] == factors[state.D_VELOCITY][0]
+    rot = np.asarray(w.state)[state.D_ROTATION]
+    np.testing.assert_array_equal(rot, [200.0, 200.0, 2.0])
+    np.testing.assert_array_equal(np.asarray(w.control), np.asarray(base.control))
+    with pytest.raises(ValueError, match="unknown knobs"):
+        task_lib.Weights.tuned(speed=1.0)
+
+
 def test_cost_is_the_papers_objective(params, controller):
     """l(x, u) = ||x - x_ref||_Q^2 + Q_E (E(x) - E_ref)^2 + ||u - u_idle||_R^2, and the
     terminal term is the state part with each entry times its terminal factor."""
