@@ -12,8 +12,9 @@ one arm per group of `montecarlo.FACTOR_GROUPS` (model error, timing, noise, sta
 push, command) drawn alone on top of "mean", and "all" (the default distributions).
 Every arm runs the same controller, trial length and seeds 0 .. trials - 1 with one
 compiled batch (`montecarlo.Runner`), so the arms differ by their draws alone. With
---knobs, every arm runs once per weight setting (`task.Weights.tuned` knobs, traced, so
-the same compiled batch; "default" is `Weights.default()`), same seeds. Writes
+--knobs, every seed of an arm runs once per weight setting (`task.Weights.tuned` knobs,
+traced, so one compiled batch holds them side by side; "default" is
+`Weights.default()`). Writes
 benchmarks/results/montecarlo_factors_<plant>_<backend>.json (--tag: a suffix),
 rewritten after every arm: per scenario, setting and arm the success and crash rates
 with 95 % intervals, the failed checks, the crash reasons and the wall time.
@@ -78,20 +79,23 @@ def main(argv=None):
             ticks = int(round(duration / controller.config.dt))
             runner = montecarlo.Runner(controller, config, ticks)
         out["scenarios"][name] = {text: {} for text in settings}
+        variants = [task_lib.Weights.tuned(**knobs) for knobs in settings.values()]
         for arm in args.arms:
-            for text, knobs in settings.items():
-                def progress(done, total, rep, arm=arm, text=text):
-                    print(f"{name} {arm} {text}: {done}/{total} trials, success "
-                          f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
-                          f"{rep['wall_s']:.0f} s", flush=True)
+            def progress(done, total, rep, arm=arm):
+                print(f"{name} {arm}: {done}/{total} runs, success "
+                      f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
+                      f"{rep['wall_s']:.0f} s", flush=True)
 
-                rep = montecarlo.run(name, trials, 0, duration, config, controller,
-                                     montecarlo.factor_arms(dist)[arm], args.batch,
-                                     progress=progress, runner=runner,
-                                     weights=task_lib.Weights.tuned(**knobs) if knobs
-                                     else None)
-                out["scenarios"][name][text][arm] = summary(rep)
-                write(f"montecarlo_factors_{args.plant}{args.tag}", out, args)
+            rep = montecarlo.run(name, trials, 0, duration, config, controller,
+                                 montecarlo.factor_arms(dist)[arm], args.batch,
+                                 progress=progress, runner=runner,
+                                 weights=variants if len(variants) > 1 else None)
+            parts = montecarlo.split_variants(rep, len(variants))
+            for text, part in zip(settings, parts, strict=True):
+                out["scenarios"][name][text][arm] = summary(part)
+                print(f"  {text}: success {part['success_rate']:.3f}, crashes "
+                      f"{part['crash_rate']:.3f}", flush=True)
+            write(f"montecarlo_factors_{args.plant}{args.tag}", out, args)
 
 
 if __name__ == "__main__":

@@ -327,7 +327,10 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     runner: a `Runner` of this controller, config and trial length to reuse (its compiled
     batch), e.g. across `factor_arms`; default a new one (compiled on its first batch).
     weights: every trial's cost weights (`task.Weights`, traced: no recompile; default
-    the scenarios' `Weights.default()`). Returns the report (`report`)."""
+    the scenarios' `Weights.default()`), or a list of V of them: then every seed runs
+    once with each, side by side in the batches (trials x V runs; each result's
+    "variant" is its index in the list; `split_variants` splits the report). Returns
+    the report (`report`)."""
     if name not in scenarios.SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
     if trials < 1:
@@ -339,7 +342,10 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     ticks = int(round(duration / controller.config.dt))
     params = (DashParams.default() if params is None else params).astype(dtype)
     plant_params = None if plant_params is None else plant_params.astype(dtype)
+    variants = list(weights) if isinstance(weights, (list, tuple)) else [weights]
     if not config.plant_kind.jittable:
+        if len(variants) > 1:
+            raise ValueError("a host plant (MuJoCo C) runs one weights variant at a time")
         return _run_host(name, trials, seed, duration, config, controller, dist, out_dir,
                          progress, dtype, params, plant_params, weights)
     if runner is None:
@@ -350,12 +356,14 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     cpu = runner.devices[0].platform == "cpu"
     batch = batch or (4 if cpu else 256) * len(runner.devices)
     results, start = [], time.perf_counter()
+    jobs = [(s, v) for s in range(seed, seed + trials) for v in range(len(variants))]
 
     def inputs(first):
-        seeds = range(seed + first, seed + min(trials, first + batch))
+        these = jobs[first:first + batch]
+        seeds = [s for s, _ in these]
         drawn = [draw(s, name, duration, dist) for s in seeds]
-        built = [build(t, name, duration, params, dtype, plant_params, weights)
-                 for t in drawn]
+        built = [build(t, name, duration, params, dtype, plant_params, variants[v])
+                 for t, (_, v) in zip(drawn, these, strict=True)]
         for _, _, cond, _ in built:
             sim.check_conditions(cond, config, controller.config.dt)
         pl = _stack([sim.prepare(config, b[1]) for b in built])
@@ -367,7 +375,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
 
     # pipelined: the next batch is built while the devices run this one (host work per
     # trial, building the scenario and evaluating its run, is tens of ms)
-    rep, firsts = None, list(range(0, trials, batch))
+    rep, firsts = None, list(range(0, len(jobs), batch))
     drawn, built, args = inputs(firsts[0])
     started = runner.dispatch(*args)
     for i in range(len(firsts)):
@@ -380,12 +388,14 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
             one = jax.tree.map(lambda a, j=j: a[j], logs)
             res = sim.result_from_logs(one, sc.task, p, config, controller.config.dt)
             results.append(evaluate(name, t, sc, res))
+            if len(variants) > 1:
+                results[-1]["variant"] = jobs[len(results) - 1][1]
         rep = report(name, results, duration, dist, config, time.perf_counter() - start,
                      runner.devices)
         if out_dir is not None:
             write_report(rep, out_dir)
         if progress is not None:
-            progress(len(results), trials, rep)
+            progress(len(results), len(jobs), rep)
     return rep
 
 
@@ -415,6 +425,16 @@ def _run_host(name, trials, seed, duration, config, controller, dist, out_dir, p
 def report(name, results, duration, dist, config, wall_s, devices=None) -> dict:
     """Success and crash rates with 95 % intervals, the failed trials, per-factor data.
     devices: those the trials ran on (default every local one), named in "device"."""
+    devices = jax.local_devices() if devices is None else devices
+    d = devices[0]
+    return {"scenario": name, "trials": len(results), "duration_s": duration,
+            "device": f"{d.platform}:{getattr(d, 'device_kind', '')} x {len(devices)}",
+            "plant": type(config.plant_kind).__name__, "wall_s": wall_s,
+            **_rates(results), "distributions": dataclasses.asdict(dist),
+            "results": results}
+
+
+def _rates(results) -> dict:
     n = len(results)
     ok = sum(r["success"] for r in results)
     crashes = sum(r["crashed"] for r in results)
@@ -422,17 +442,21 @@ def report(name, results, duration, dist, config, wall_s, devices=None) -> dict:
     for r in results:
         for c in r["failed_checks"]:
             reasons[c] = reasons.get(c, 0) + 1
-    devices = jax.local_devices() if devices is None else devices
-    d = devices[0]
-    return {"scenario": name, "trials": n, "duration_s": duration,
-            "device": f"{d.platform}:{getattr(d, 'device_kind', '')} x {len(devices)}",
-            "plant": type(config.plant_kind).__name__, "wall_s": wall_s,
-            "success_rate": ok / n, "success_ci95": wilson(ok, n),
+    return {"trials": n, "success_rate": ok / n, "success_ci95": wilson(ok, n),
             "crash_rate": crashes / n, "crash_ci95": wilson(crashes, n),
             "failed_checks": reasons,
             "failed": [{k: r[k] for k in ("seed", "failed_checks", "crash_reason")}
-                       for r in results if not r["success"]],
-            "distributions": dataclasses.asdict(dist), "results": results}
+                       for r in results if not r["success"]]}
+
+
+def split_variants(rep: dict, variants: int) -> list[dict]:
+    """The per-variant reports of a `run` with a list of `variants` weights: each the
+    report with that variant's results alone (same seeds) and their rates."""
+    out = []
+    for v in range(variants):
+        mine = [r for r in rep["results"] if r.get("variant", 0) == v]
+        out.append({**rep, **_rates(mine), "results": mine})
+    return out
 
 
 def write_report(rep: dict, out_dir: str) -> str:

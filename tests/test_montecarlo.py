@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from dash_jax import DashParams, montecarlo, mpc, scenarios, sim, state
+from dash_jax import task as task_lib
 
 SMALL = mpc.Controller(mpc.MPCConfig(horizon=5, iterations=2))
 
@@ -77,11 +78,37 @@ def test_wilson_interval():
 
 
 @pytest.fixture(scope="module")
-def small_report(tmp_path_factory):
+def small_runner():
+    """One compiled batch of 3 hop trials of 0.6 s, shared by the runs below."""
+    return montecarlo.Runner(SMALL, montecarlo.loop_config(), ticks=20)
+
+
+@pytest.fixture(scope="module")
+def small_report(tmp_path_factory, small_runner):
     out = tmp_path_factory.mktemp("mc")
     rep = montecarlo.run("hop", 3, seed=11, duration=0.6, controller=SMALL, batch=3,
-                         out_dir=str(out))
+                         out_dir=str(out), runner=small_runner)
     return rep, out
+
+
+def test_weights_variants_run_side_by_side(small_report, small_runner):
+    """A list of weights runs every seed once with each, in the same batches; a variant
+    with the default weights repeats the plain run's trial, another weighting changes
+    it, and `split_variants` gives each variant's rates."""
+    rep, _ = small_report
+    variants = [None, task_lib.Weights.default(), task_lib.Weights.tuned(att=40.0, tatt=1.0)]
+    both = montecarlo.run("hop", 1, seed=12, duration=0.6, controller=SMALL, batch=3,
+                          runner=small_runner, weights=variants)
+    assert [(r["seed"], r["variant"]) for r in both["results"]] == [(12, 0), (12, 1),
+                                                                    (12, 2)]
+    plain = rep["results"][1]["metrics"]
+    for r in both["results"][:2]:
+        for k, v in plain.items():
+            assert r["metrics"][k] == (v if v is None else pytest.approx(v, rel=1e-9)), k
+    assert both["results"][2]["metrics"] != plain
+    parts = montecarlo.split_variants(both, 3)
+    assert [p["trials"] for p in parts] == [1, 1, 1]
+    assert [p["results"][0]["variant"] for p in parts] == [0, 1, 2]
 
 
 def test_a_small_monte_carlo_reports_every_trial(small_report):
