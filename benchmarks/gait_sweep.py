@@ -22,7 +22,8 @@ Knobs (defaults are `task.Weights.default()` and the traverse reference):
   R       thrust weight                         vane   vane-angle weight
   QE      energy weight                         term   terminal factor
   tatt    terminal factor of roll/pitch and their rates
-  tpos    terminal factor of x-y position   tvel   terminal factor of x-y velocity
+  tpos    terminal factor of x-y position       tvel   terminal factor of x-y velocity
+  cap     terminal capture weight [1/m^2]       tau    its time constant [s]
   apex    hop apex of the energy target [m]     speed  commanded speed [m/s]
   hold    seconds of position hold before the velocity command
 """

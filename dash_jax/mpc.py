@@ -196,7 +196,13 @@ def make_problem(config: MPCConfig) -> ilqr.Problem:
         return jnp.concatenate([residual(x, k, data), jnp.sqrt(2.0 * w.control) * du])
 
     def terminal_residual(x, data: ProblemData):
-        return jnp.sqrt(data.task.weights.terminal) * residual(x, config.horizon, data)
+        w = data.task.weights
+        ref = data.X_ref[config.horizon]
+        tau = w.capture[1]
+        capture = (state.position(x) - state.position(ref)
+                   + tau * (state.velocity(x) - state.velocity(ref)))[:2]
+        return jnp.concatenate([jnp.sqrt(w.terminal) * residual(x, config.horizon, data),
+                                jnp.sqrt(2.0 * w.capture[0]) * capture])
 
     def dynamics_fn(x, u, k, data: ProblemData):
         x_next, _ = contact.actuated_step(data.task.params, x, u, config.dt,

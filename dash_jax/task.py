@@ -40,13 +40,20 @@ class Weights:
     ds m, dv (3) m/s, d_omega (3) rad/s body, ds_dot m/s] (`state.tangent` builds it by
     name); energy: Q_E [1/J^2]; control (5,): diagonal of R on u - u_idle [N, rad];
     terminal (15,): factors on the diagonal of Q_x (14 entries) and on Q_E (last entry)
-    at knot N (`terminal_factors` builds it by name).
+    at knot N (`terminal_factors` builds it by name); capture (2,): [weight 1/m^2,
+    time constant tau s] of the terminal capture term weight * |p_xy + tau v_xy -
+    (p_ref_xy + tau v_ref_xy)|^2 at knot N, which stands for the hops beyond the
+    horizon: it prices the position error the robot will have about tau later, so a
+    robot that ends the horizon moving towards its reference at |error| / tau pays
+    nothing and one moving away pays for its error and its speed together (default
+    weight 0: off).
     """
 
     state: jnp.ndarray
     energy: jnp.ndarray
     control: jnp.ndarray
     terminal: jnp.ndarray
+    capture: jnp.ndarray = dataclasses.field(default_factory=lambda: np.array([0.0, 0.5]))
 
     @staticmethod
     def default() -> Weights:
@@ -76,7 +83,8 @@ class Weights:
         pos, att, rate, vel: x-y position, roll-pitch attitude and rate, x-y velocity
         weights of Q_x; R, vane: thrust and vane-angle weights; QE: Q_E; term: terminal
         factor of every other entry; tatt: terminal factor of roll-pitch and their rates;
-        tpos, tvel: terminal factors of x-y position and velocity (None: `term`). Heights,
+        tpos, tvel: terminal factors of x-y position and velocity (None: `term`); cap,
+        tau: the terminal capture term's weight and time constant (`Weights`). Heights,
         yaw and the leg keep their weights. Weights are traced, so a sweep over knobs
         shares one compiled controller (benchmarks/gait_sweep.py,
         benchmarks/montecarlo_factors.py --knobs)."""
@@ -98,13 +106,14 @@ class Weights:
                                     velocity=(tvel, tvel, term))
         control = np.full(5, float(k["vane"]))  # u = [T_p, alpha_1..4]
         control[0] = k["R"]
-        return Weights(q_x, np.asarray(float(k["QE"])), control, terminal)
+        return Weights(q_x, np.asarray(float(k["QE"])), control, terminal,
+                       np.array([k["cap"], k["tau"]], float))
 
 
 # the knobs of `Weights.tuned` and their values in `Weights.default()`
 WEIGHT_KNOBS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 8.0, "R": 0.02,
                 "vane": 1.0, "QE": 3.0, "term": 10.0, "tatt": 50.0, "tpos": None,
-                "tvel": None}
+                "tvel": None, "cap": 0.0, "tau": 0.5}
 
 
 def terminal_factors(base: float = 10.0, energy: float | None = None, **parts):
@@ -284,7 +293,7 @@ class Task:
             raise ValueError("Reference: every entry must be finite")
         w = self.weights
         shapes = {"state": (state.NDX,), "energy": (), "control": (actuation.NU,),
-                  "terminal": (state.NDX + 1,)}
+                  "terminal": (state.NDX + 1,), "capture": (2,)}
         for name, shape in shapes.items():
             value = np.asarray(getattr(w, name))
             if value.shape != shape:

@@ -83,6 +83,13 @@ def test_cost_is_the_papers_objective(params, controller):
     termN = np.sum(w.terminal[:-1] * w.state * dxN**2) + w.terminal[-1] * w.energy * (
         E - float(task.reference.energy))**2
     assert float(prob.terminal(x, data)) == pytest.approx(termN, rel=1e-12)
+    # the capture term adds weight * |p_xy + tau v_xy - (p_ref + tau v_ref)_xy|^2
+    cap = dataclasses.replace(task, weights=task_lib.Weights.tuned(cap=30.0, tau=0.4))
+    data_cap = controller.problem_data(cap, 0.0, jnp.float64)
+    ref = np.asarray(data.X_ref[-1])
+    e = (np.asarray(state.position(x)) - state.position(ref)
+         + 0.4 * (np.asarray(state.velocity(x)) - state.velocity(ref)))[:2]
+    assert float(prob.terminal(x, data_cap)) == pytest.approx(termN + 30.0 * e @ e, rel=1e-12)
 
 
 def test_keep_out_matches_geometry(params):
