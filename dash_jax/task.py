@@ -74,6 +74,18 @@ class Weights:
         thrust. A plan that ends tilted or turning leaves a foot placement no later plan
         can recover from; without these weights hopping at 0.3 m/s pitches over within
         a few hops (`benchmarks/gait_sweep.py` sweeps them in closed loop).
+
+        The horizontal velocity weighs 30 / (m/s)^2 and, at the end of the horizon, 200
+        times that, with the end position 50 times its running weight: the horizon sees
+        about one hop, and a plan that leaves it with speed it did not plan for is the
+        one that tips over a few hops later (after a push the tilted thrust adds speed
+        at every hop). Judged by the Monte Carlo harness, same seeds, LCP plant
+        (`benchmarks/montecarlo_factors.py`; results/montecarlo_factors_lcp_push_cpu.json
+        and montecarlo_factors_lcp_all_cpu.json): pushes alone, 12 seeds, 1 success and
+        8 crashes with the earlier 8 / 10 / 10 (velocity, its and the position's
+        terminal factors) against 7 and 2; the default distributions, 12 seeds, hop 0
+        and 7 against 2 and 0, traverse 3 and 8 against 7 and 5, fly 6 and 0 against 8
+        and 0 (successes and crashes of 12).
         """
         return Weights.tuned()
 
@@ -111,9 +123,9 @@ class Weights:
 
 
 # the knobs of `Weights.tuned` and their values in `Weights.default()`
-WEIGHT_KNOBS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 8.0, "R": 0.02,
-                "vane": 1.0, "QE": 3.0, "term": 10.0, "tatt": 50.0, "tpos": None,
-                "tvel": None, "cap": 0.0, "tau": 0.5}
+WEIGHT_KNOBS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 30.0, "R": 0.02,
+                "vane": 1.0, "QE": 3.0, "term": 10.0, "tatt": 50.0, "tpos": 50.0,
+                "tvel": 200.0, "cap": 0.0, "tau": 0.5}
 
 
 def terminal_factors(base: float = 10.0, energy: float | None = None, **parts):
