@@ -347,7 +347,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         if len(variants) > 1:
             raise ValueError("a host plant (MuJoCo C) runs one weights variant at a time")
         return _run_host(name, trials, seed, duration, config, controller, dist, out_dir,
-                         progress, dtype, params, plant_params, weights)
+                         progress, dtype, params, plant_params, variants[0])
     if runner is None:
         runner = Runner(controller, config, ticks, devices)
     elif (runner.controller, runner.config, runner.ticks) != (controller, config, ticks):
