@@ -92,7 +92,7 @@ def crash(X, body_clearance, plant_dt: float) -> dict:
     finite = np.all(np.isfinite(X), axis=1)
     tilted = finite & (tilt(X) > CRASH_TILT)  # a non-finite row's NaN tilt compares False
     touched = ~(np.asarray(body_clearance) > 0.0)
-    flags = np.stack([~finite, tilted & finite, touched & finite])  # CRASH_REASONS order
+    flags = np.stack([~finite, tilted, touched & finite])  # CRASH_REASONS order
     hit = flags.any(axis=0)
     if not hit.any():
         return {"crashed": False, "crash_time_s": None, "crash_reason": None}
