@@ -587,12 +587,20 @@ def test_faults_are_visible_after_fault_after(emulators):
     assert summary["mocap_dropped"] + summary["mocap_delayed"] == round(
         (summary["plant_time_s"] - start) / PLANT_DT)
     assert len(odometry) == summary["sent"]["ODOMETRY"]
-    # ... and the rest arriving DELAY later than the undelayed ones did
-    lag = np.array([t for t, _ in odometry]) - stamps
-    extra = np.median(lag[after]) - np.median(lag[before])
-    assert 0.5 * DELAY < extra < DELAY + 0.15
-    # no HEARTBEAT from the fault on, while the attitude stream goes on
+    # ... and the rest arriving DELAY of plant time later than the undelayed ones did. The
+    # plant clock at an arrival is that of the last attitude packet received by then (the
+    # client drains the px4 link first): wall-clock lag would count the plant falling
+    # behind real time on a loaded machine as delay (0.68 s once on CI).
     attitude = client.timed("ATTITUDE_QUATERNION")
+    attitude_wall = np.array([t for t, _ in attitude])
+    attitude_plant = np.array([m.time_boot_ms for _, m in attitude]) * 1e-3
+    arrival = np.array([t for t, _ in odometry])
+    last = np.searchsorted(attitude_wall, arrival, side="right") - 1
+    assert (last >= 0).all()
+    lag = attitude_plant[last] - stamps
+    extra = np.median(lag[after]) - np.median(lag[before])
+    assert DELAY - 0.03 < extra < DELAY + 0.03
+    # no HEARTBEAT from the fault on, while the attitude stream goes on
     fault_wall = next(t for t, m in attitude if m.time_boot_ms >= round(start * 1e3))
     beats = [t for t, _ in client.timed("HEARTBEAT")]
     assert any(t < fault_wall for t in beats)
