@@ -160,6 +160,24 @@ def build_lcp(params: DashParams, q, v, u, dt, terrain: Terrain,
     return ContactLCP(Mz, qz, G, Minv_Gt, v_free, D, normal, phi)
 
 
+def open_contact_guess(prob: ContactLCP, nd: int):
+    """The LCP's solution when the foot is off the ground, in closed form: no foot
+    impulse (lam_n = beta = 0); each travel stop's impulse from its own row alone,
+    lam_l = max(0, -q_l / M_ll) (in flight the preloaded leg rests on its extension
+    stop); the slack eta (the sliding speed: any value making every friction row
+    w >= 0) at the least such value. It is the solution when the normal row and the
+    other stop's row come out w >= 0, which `lcp.solve` checks (`lcp.is_solution`),
+    pivoting only where the check fails, so a step in flight costs no Lemke pivot.
+    Where both are solutions the impulses agree (the stops' rows have a positive
+    diagonal); only the undetermined eta may differ, which moves no state."""
+    stops = slice(nd + 2, nd + 4)
+    M, q = prob.M, prob.q
+    lam = jnp.maximum(0.0, -q[stops] / jnp.diagonal(M)[stops])
+    w_friction = q[1:nd + 1] + M[1:nd + 1, stops] @ lam
+    eta = jnp.maximum(0.0, -jnp.min(w_friction))
+    return jnp.zeros_like(q).at[nd + 1].set(eta).at[stops].set(lam)
+
+
 def _impulses(z, nd):
     """Impulses on the G rows (nd + 3,) from the LCP solution (drops eta)."""
     return jnp.concatenate([z[:nd + 1], z[nd + 2:]])
@@ -195,7 +213,8 @@ def step(params: DashParams, x, u, dt, terrain: Terrain,
     nd = config.friction_directions
     prob = build_lcp(params, q, v, us, dts, terrain, config)
     sol = lcp.solve(prob.M, prob.q, config.lcp_config(), rho=config.rho,
-                    relax=config.relax_mask(x.dtype))
+                    relax=config.relax_mask(x.dtype),
+                    warm_start=jax.lax.stop_gradient(open_contact_guess(prob, nd)))
     impulses = _impulses(sol.z, nd)
     v_next = prob.v_free + prob.Minv_Gt @ impulses
     q_next = dynamics.integrate_configuration(q, v_next, dts)

@@ -6,7 +6,9 @@ Solvers (both pure, jittable and vmappable; pick one with `LCPConfig.method`):
 
 * Lemke's complementary pivoting with covering vector e = 1, a lexicographic ratio test
   (anti-cycling) and a static pivot budget (`lax.while_loop`, forward only). The final
-  active set is polished by one linear solve, so residuals reach float64 round-off.
+  active set is polished by one linear solve, so residuals reach float64 round-off. A
+  candidate solution (`warm_start`) that satisfies the LCP exactly is taken without
+  pivoting or polishing (both are loops that then run no trip, also under `vmap`).
 * Projected Gauss-Seidel, optionally over-relaxed and warm-started, for a fixed number of
   sweeps or until the residual is below a tolerance (`lax.while_loop`). Rows are visited
   one at a time; a static `blocks` partition groups rows that must be solved together
@@ -100,8 +102,10 @@ def _tie_tolerance(dtype):
 # --------------------------------------------------------------------------------------
 # Lemke
 # --------------------------------------------------------------------------------------
-def _lemke(M, q, max_pivots):
-    """Lemke's method on the tableau [I, -M, -e, q]. Returns (z, status, pivots)."""
+def _lemke(M, q, max_pivots, skip=False):
+    """Lemke's method on the tableau [I, -M, -e, q]. Returns (z, status, pivots).
+    skip (bool scalar): run no pivot (the caller has a solution); z is then meaningless
+    and the status SOLVED."""
     n = q.shape[0]
     dtype = q.dtype
     tol = _tie_tolerance(dtype)
@@ -121,19 +125,24 @@ def _lemke(M, q, max_pivots):
         cand = c > tol * scale
         safe = jnp.where(cand, c, 1.0)
 
-        def refine(carry):
-            k, cand = carry
-            key = jnp.where(k == 0, T[:, rhs], T[:, jnp.maximum(k - 1, 0)])
+        def keep(key, cand):
             ratio = jnp.where(cand, key / safe, jnp.inf)
             best = jnp.min(ratio)
-            keep = cand & (ratio <= best + tol * (1.0 + jnp.abs(best)))
-            return k + 1, jnp.where(jnp.any(keep), keep, cand)
+            kept = cand & (ratio <= best + tol * (1.0 + jnp.abs(best)))
+            return jnp.where(jnp.any(kept), kept, cand)
+
+        def refine(carry):
+            k, cand = carry
+            return k + 1, keep(T[:, k - 1], cand)
 
         def tied(carry):  # a single candidate is final: refining keeps it
             k, cand = carry
             return (k <= n) & (jnp.sum(cand) > 1)
 
-        _, cand_final = jax.lax.while_loop(tied, refine, (jnp.asarray(0), cand))
+        # the ratio on the right-hand side inline: the lexicographic loop runs only on a
+        # tie, so an ordinary pivot executes no loop trip
+        first = keep(T[:, rhs], cand)
+        _, cand_final = jax.lax.while_loop(tied, refine, (jnp.asarray(1), first))
         r = jnp.argmax(cand_final)
         return jnp.where(jnp.any(cand), r, -1)
 
@@ -163,7 +172,7 @@ def _lemke(M, q, max_pivots):
                            jnp.where(finished, LCPStatus.SOLVED, status))
         return T, basis, next_entering, k + 1, ray | finished, status
 
-    trivial = jnp.all(q >= 0)
+    trivial = jnp.all(q >= 0) | skip
     init = (T0, basis0, entering0, jnp.int32(1), trivial,
             jnp.int32(LCPStatus.BUDGET_EXHAUSTED))
     T, basis, _, pivots, done, status = jax.lax.while_loop(cond, body, init)
@@ -174,6 +183,29 @@ def _lemke(M, q, max_pivots):
     status = jnp.where(trivial, LCPStatus.SOLVED, status)
     pivots = jnp.where(trivial, 0, pivots)
     return jnp.maximum(z, 0.0), status.astype(jnp.int32), pivots.astype(jnp.int32)
+
+
+def _at_most_once(pred, fn, x):
+    """fn(x) where pred (bool scalar), else x: a `while_loop` of at most one trip rather
+    than `lax.cond`, because under `vmap` a cond runs both branches for every element
+    while this loop runs its body only when some element of the batch needs it."""
+
+    def body(carry):
+        _, y = carry
+        return jnp.asarray(False), fn(y)
+
+    return jax.lax.while_loop(lambda carry: carry[0], body, (jnp.asarray(pred), x))[1]
+
+
+def is_solution(M, q, z):
+    """True where z solves the LCP to float round-off: z >= 0, and w = M z + q and
+    z_i w_i within `_tie_tolerance` of the data's scale (w >= -tol s, |z_i w_i| <= tol s^2,
+    s = 1 + max |M| + max |q| + max |z|)."""
+    w = M @ z + q
+    scale = 1.0 + jnp.max(jnp.abs(M)) + jnp.max(jnp.abs(q)) + jnp.max(jnp.abs(z))
+    tol = _tie_tolerance(q.dtype)
+    return (jnp.all(z >= 0) & jnp.all(w >= -tol * scale)
+            & (jnp.max(jnp.abs(z * w)) <= tol * scale**2))
 
 
 def _active_system(M, active, diag_extra=None):
@@ -245,8 +277,12 @@ def _forward(config: LCPConfig, M, q, warm_start):
     q_safe = jnp.where(finite, q, jnp.zeros_like(q))
     if config.method == "lemke":
         budget = config.max_pivots or 4 * n + 10
-        z, status, iters = _lemke(M_safe, q_safe, budget)
-        z = jnp.where(status == LCPStatus.SOLVED, _polish(M_safe, q_safe, z), z)
+        guess = jnp.where(jnp.all(jnp.isfinite(warm_start)), warm_start, -1.0)
+        accepted = is_solution(M_safe, q_safe, guess)
+        z, status, iters = _lemke(M_safe, q_safe, budget, skip=accepted)
+        z = _at_most_once((status == LCPStatus.SOLVED) & ~accepted,
+                          lambda z: _polish(M_safe, q_safe, z), z)
+        z = jnp.where(accepted, guess, z)
     else:
         z0 = jnp.where(jnp.all(jnp.isfinite(warm_start)), jnp.maximum(warm_start, 0.0), 0.0)
         z, status, iters = _pgs(M_safe, q_safe, z0, config)
@@ -296,7 +332,9 @@ def solve(M, q, config: LCPConfig = LCPConfig(), *, rho=0.0, relax=None,
     """Solve the LCP (M (n, n), q (n,)) with `config.method`; differentiable in M and q.
 
     rho: relaxation of the rows flagged by `relax` ((n,) 0/1 mask, default none) in the
-    backward pass, see the module docstring. warm_start: (n,) initial z for PGS.
+    backward pass, see the module docstring. warm_start: (n,) initial z for PGS; for
+    Lemke a candidate that is returned as it is, with no pivot, when it solves the LCP
+    (`is_solution`), e.g. a contact's closed-form answer when it is open.
     A NaN/inf in M or q gives status NONFINITE and z = 0, never NaN.
     """
     n = q.shape[-1]

@@ -95,6 +95,50 @@ def test_pgs_agrees_with_lemke_on_contact_problems(params):
     assert worst < PGS_TOL, worst
 
 
+def test_lemke_takes_a_solving_candidate_without_pivots():
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        M = jnp.asarray(p_matrix(rng))
+        q = jnp.asarray(rng.normal(size=N))
+        plain = solve(M, q, lcp.LCPConfig())
+        assert int(plain.iterations) > 0 and bool(lcp.is_solution(M, q, plain.z))
+        taken = solve(M, q, lcp.LCPConfig(), warm_start=plain.z)
+        assert int(taken.iterations) == 0 and int(taken.status) == lcp.LCPStatus.SOLVED
+        np.testing.assert_array_equal(taken.z, plain.z)
+        # a candidate that does not solve the LCP is ignored: Lemke's answer, pivots and all
+        for wrong in (plain.z + 0.1, plain.z - 0.1, jnp.full(N, jnp.nan)):
+            assert not bool(lcp.is_solution(M, q, wrong))
+            other = solve(M, q, lcp.LCPConfig(), warm_start=wrong)
+            np.testing.assert_array_equal(other.z, plain.z)
+            assert int(other.iterations) == int(plain.iterations)
+
+
+def test_open_contact_guess_is_lemkes_answer_whenever_it_solves(params):
+    """The closed-form flight answer (`contact.open_contact_guess`): wherever the check
+    accepts it, its impulses and velocity are Lemke's; it is accepted in flight (the leg
+    on its extension stop) and refused in ground contact, where Lemke pivots."""
+    rng = np.random.default_rng(5)
+    accepted = refused = 0
+    for i in range(60):
+        prob = random_contact_problem(params, rng)
+        if i % 2:  # lift every other robot clear of the ground: flight
+            prob = prob._replace(q=prob.q.at[0].add(50.0))
+        guess = contact.open_contact_guess(prob, CFG.friction_directions)
+        plain = solve(prob.M, prob.q, CFG.lcp_config())
+        taken = solve(prob.M, prob.q, CFG.lcp_config(), warm_start=guess)
+        np.testing.assert_allclose(physical(prob, taken.z), physical(prob, plain.z),
+                                   atol=1e-12)
+        if bool(lcp.is_solution(prob.M, prob.q, guess)):
+            accepted += 1
+            assert int(taken.iterations) == 0
+            np.testing.assert_array_equal(taken.z, guess)
+        else:
+            refused += 1
+            assert float(plain.z[0]) > 0 or float(jnp.min(prob.q[CFG.friction_directions
+                                                                 + 2:])) < 0
+    assert accepted >= 25 and refused >= 10, (accepted, refused)
+
+
 def test_pgs_scalar_rows_on_symmetric_problem():
     rng = np.random.default_rng(3)
     A = rng.normal(size=(N, N))
