@@ -206,7 +206,8 @@ class ILQRSolution(NamedTuple):
     """X [N+1, nx], U [N, nu], K [N, nu, ndx] feedback and k [N, nu] feed-forward of the
     last backward pass; cost (objective without penalties); status (ILQRStatus, int32);
     iterations (inner iterations in all); max_violation of g <= 0 (0 without
-    constraints); defect (largest remaining gap norm); expected_improvement of the last
+    constraints); defect (largest remaining gap norm: (1 - alpha) times the last
+    linearisation's, a step alpha closing that fraction); expected_improvement of the last
     step; multipliers [N, nc] of the constraints; mu (final regularisation).
 
     With status NONFINITE, X, U, K, k and cost are NaN and the other fields are not
@@ -497,6 +498,7 @@ class _State(NamedTuple):
     done: jnp.ndarray
     failed: jnp.ndarray
     expected: jnp.ndarray
+    defect: jnp.ndarray  # largest gap norm of the iterate X, U
 
 
 def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, penalty,
@@ -563,8 +565,12 @@ def _inner(problem: Problem, config: ILQRConfig, x0, state: _State, data, lam, p
         mu_next = jnp.where(any_ok, jnp.maximum(mu / config.mu_factor, config.mu_min),
                             mu * config.mu_factor)
         failed = (~any_ok) & (mu_next > config.mu_max) & ~converged
+        # a step alpha leaves (1 - alpha) of every gap (the trial closes the rest), so the
+        # new iterate's defects need no second evaluation of the dynamics
+        gap_norm = jnp.max(jnp.linalg.norm(gaps, axis=1))
+        defect = jnp.where(any_ok, (1.0 - alphas[best]) * gap_norm, gap_norm)
         return _State(X_new, U_new, bw.K, bw.k, cost_new, mu_next, s.iteration + 1,
-                      converged | failed, failed, exp_full)
+                      converged | failed, failed, exp_full, defect)
 
     state = state._replace(done=~valid, failed=jnp.asarray(False),
                            cost=merit(state.X, state.U))
@@ -633,7 +639,7 @@ def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
     state = _State(X0, U0, jnp.zeros((N, problem.nu, ndx), dtype),
                    jnp.zeros((N, problem.nu), dtype), jnp.asarray(jnp.inf, dtype),
                    jnp.asarray(config.mu_init, dtype), jnp.asarray(0), jnp.asarray(False),
-                   jnp.asarray(False), jnp.asarray(0.0, dtype))
+                   jnp.asarray(False), jnp.asarray(0.0, dtype), jnp.asarray(0.0, dtype))
 
     def violations(X, U):
         if problem.constraints is None:
@@ -647,7 +653,9 @@ def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
              & jnp.isfinite(total_cost(problem, X0, U0, data))
              & jnp.all(jnp.isfinite(violations(X0, U0))))
     if X_init is not None:  # a rollout's gaps are zero wherever its states are finite
-        valid = valid & jnp.all(jnp.isfinite(_gaps(problem, x0_safe, X0, U0, data)))
+        gaps0 = _gaps(problem, x0_safe, X0, U0, data)
+        valid = valid & jnp.all(jnp.isfinite(gaps0))
+        state = state._replace(defect=jnp.max(jnp.linalg.norm(gaps0, axis=1)))
 
     def outer(carry, _):
         state, lam, penalty, total = carry
@@ -665,8 +673,7 @@ def _solve(problem, x0, U_init, lower, upper, data, config, X_init, multipliers,
                                                   length=config.al_iterations)
     g = violations(state.X, state.U)
     max_violation = jnp.max(jnp.maximum(g, 0.0), initial=0.0)
-    gaps = _gaps(problem, x0_safe, state.X, state.U, data)
-    defect = jnp.max(jnp.linalg.norm(gaps, axis=1))
+    defect = state.defect
     cost = total_cost(problem, state.X, state.U, data)
     finite_out = (jnp.all(jnp.isfinite(state.X)) & jnp.all(jnp.isfinite(state.U))
                   & jnp.isfinite(cost) & jnp.isfinite(max_violation) & jnp.isfinite(defect))

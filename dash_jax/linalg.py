@@ -16,8 +16,9 @@ under `vmap` like any arithmetic and runs on any backend.
 - `inv(A)` = solve(A, I).
 
 `solve` and `spd_solve` have a `custom_jvp`: d x = A^-1 (d b - d A x), applied with
-the same factors, so reverse mode (jacrev through the contact step) transposes two
-triangular solves instead of differentiating the elimination.
+the same factors (`spd_solve`: as a product with A^-1, formed by the same substitutions
+as x), so reverse mode (jacrev through the contact step) transposes a triangular solve
+or a matrix product instead of differentiating the elimination.
 """
 
 from __future__ import annotations
@@ -144,8 +145,15 @@ def _spd_solve_jvp(primals, tangents):
     A, b = primals
     dA, db = tangents
     L = cholesky(_symmetric(A))
-    x = cho_solve(L, b)
-    return x, cho_solve(L, db - _symmetric(dA) @ x)
+    B, vector = _as_matrix(b)
+    n = B.shape[0]
+    both = cho_solve(L, jnp.concatenate([B, jnp.eye(n, dtype=B.dtype)], axis=1))
+    X, A_inv = both[:, :-n], both[:, -n:]
+    x = X[:, 0] if vector else X
+    # the tangent through the explicit inverse: one matrix product, whose transpose
+    # (reverse mode) is one product too, where the substitutions' transposes would be
+    # a chain of slices and pads per row
+    return x, A_inv @ (db - _symmetric(dA) @ x)
 
 
 __all__ = ["solve", "spd_solve", "inv", "cholesky", "cho_solve", "lu_factor", "lu_solve"]

@@ -98,8 +98,10 @@ class ControlStatus(enum.IntEnum):
 class MPCConfig:
     """Static settings (changing one recompiles).
 
-    horizon N and dt [s] (paper: 20 x 0.03 s); iterations: iLQR iterations per tick (6:
-    with 4, the robot tipped over in closed-loop traverse runs); tolerance: the solve
+    horizon N and dt [s] (paper: 20 x 0.03 s); iterations: iLQR iterations per tick (2:
+    the Monte Carlo harness, 24 seeds of each scenario under the default distributions,
+    found 2 as robust as 6, at a third of the tick, and 1 worse on hop:
+    `benchmarks/results/montecarlo_lcp_it{1,2,6}_cpu.json`); tolerance: the solve
     stops early once the expected cost decrease of a full step is below this (absolute,
     cost units); line_search: step lengths tried; contact: the model's time stepper (its
     rho is the gradient relaxation of Sec. V-C); al_penalty: keep-out penalty;
@@ -120,7 +122,7 @@ class MPCConfig:
 
     horizon: int = 20
     dt: float = 0.03
-    iterations: int = 6
+    iterations: int = 2
     tolerance: float = 1e-8
     line_search: tuple = (1.0, 0.5, 0.25, 0.1)
     contact: contact.ContactConfig = contact.ContactConfig(rho=1e-2)
