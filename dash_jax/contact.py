@@ -172,7 +172,8 @@ def open_contact_guess(prob: ContactLCP, nd: int):
     diagonal); only the undetermined eta may differ, which moves no state."""
     stops = slice(nd + 2, nd + 4)
     M, q = prob.M, prob.q
-    lam = jnp.maximum(0.0, -q[stops] / jnp.diagonal(M)[stops])
+    diagonal = jnp.stack([M[nd + 2, nd + 2], M[nd + 3, nd + 3]])  # (not jnp.diagonal: a cond)
+    lam = jnp.maximum(0.0, -q[stops] / diagonal)
     w_friction = q[1:nd + 1] + M[1:nd + 1, stops] @ lam
     eta = jnp.maximum(0.0, -jnp.min(w_friction))
     return jnp.zeros_like(q).at[nd + 1].set(eta).at[stops].set(lam)
