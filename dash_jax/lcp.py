@@ -7,7 +7,7 @@ Solvers (both pure, jittable and vmappable; pick one with `LCPConfig.method`):
 * Lemke's complementary pivoting with covering vector e = 1, a lexicographic ratio test
   (anti-cycling) and a static pivot budget (`lax.while_loop`, forward only). The final
   active set is polished by one linear solve, so residuals reach float64 round-off. A
-  candidate solution (`warm_start`) that satisfies the LCP exactly is taken without
+  candidate solution (`warm_start`) that satisfies the LCP to round-off is taken without
   pivoting or polishing (both are loops that then run no trip, also under `vmap`).
 * Projected Gauss-Seidel, optionally over-relaxed and warm-started, for a fixed number of
   sweeps or until the residual is below a tolerance (`lax.while_loop`). Rows are visited
