@@ -61,7 +61,7 @@ def main(argv=None):
     duration = 3.0 if args.smoke else args.duration
     folder = tempfile.mkdtemp(prefix="dash_deploy_loop_")
     run = stack.run(folder, deploy={"task": {"duration_s": duration}}, cache=args.cache,
-                    timeout=duration + 300.0, base=EXAMPLE)
+                    timeout=duration + 600.0, base=EXAMPLE)  # a cold compile: up to 290 s
     print(run.deploy_output[-3000:])
     if run.deploy_log is None:
         raise SystemExit(f"deploy wrote no log; output:\n{run.deploy_output}")

@@ -37,8 +37,11 @@ def _run(tmp_path, cache, duration=3.0, deploy=None, sitl=(), **kw):
                 "failsafe": {"landing_timeout_s": 2.0}}
     for section, table in (deploy or {}).items():
         sections.setdefault(section, {}).update(table)
+    # the first run compiles the exported controller cold: 197 s once on this 2-core
+    # machine with the emulator running (the same program jit-compiles in about 60 s
+    # alone), so the stack gets room for that on top of the hop
     run = stack.run(str(tmp_path), deploy=sections, sitl=list(sitl), cache=cache,
-                    timeout=240.0, **kw)
+                    timeout=480.0, **kw)
     assert run.deploy_log is not None, run.deploy_output
     return run
 
