@@ -100,8 +100,8 @@ class MPCConfig:
 
     horizon N and dt [s] (paper: 20 x 0.03 s); iterations: iLQR iterations per tick (2:
     the Monte Carlo harness, 24 seeds of each scenario under the default distributions,
-    found 2 as robust as 6, at a third of the tick, and 1 worse on hop:
-    `benchmarks/results/montecarlo_lcp_it{1,2,6}_cpu.json`); tolerance: the solve
+    found 2 as robust as 6, at a third of the tick:
+    `benchmarks/results/montecarlo_lcp_it{2,6}_cpu.json`); tolerance: the solve
     stops early once the expected cost decrease of a full step is below this (absolute,
     cost units); line_search: step lengths tried; contact: the model's time stepper (its
     rho is the gradient relaxation of Sec. V-C); al_penalty: keep-out penalty;
