@@ -97,15 +97,22 @@ def main(argv=None):
     parser.add_argument("--iterations", type=int, default=None,
                         help="iLQR iterations per tick (default: MPCConfig's); the label "
                              "gains _it<N>")
+    parser.add_argument("--cold-starts", type=float, nargs="*", default=None,
+                        help="MPCConfig.cold_starts (thrust-to-weight ratios of the extra "
+                             "starts; default MPCConfig's); the label gains _cold<F>_...")
     args = parser.parse_args(argv)
     trials = 2 if args.smoke else args.trials
     mpc_options, loop_options = CONTROLLERS[args.controller]
     if args.iterations is not None:
         mpc_options = {**mpc_options, "iterations": args.iterations}
+    if args.cold_starts is not None:
+        mpc_options = {**mpc_options, "cold_starts": tuple(args.cold_starts)}
     config = montecarlo.loop_config(plant_kind=KINDS[args.plant](), **loop_options)
     controller = montecarlo.harness_controller(**mpc_options)
     label = args.plant + ("" if args.controller == "current" else f"_{args.controller}") + (
-        "" if args.iterations is None else f"_it{args.iterations}")
+        "" if args.iterations is None else f"_it{args.iterations}") + (
+        "" if args.cold_starts is None
+        else "_cold" + "_".join(f"{f:g}" for f in args.cold_starts))
     args.out = output_dir(args)  # one folder for every write below, smoke runs included
     reports = args.reports or os.path.join(args.out, "montecarlo_reports")
     out = {"plant": args.plant, "trials": trials, "controller": args.controller,

@@ -117,7 +117,10 @@ class MPCConfig:
     from its tick to the command acting (compute, link, ESC): 0 for the ideal loop, where
     commands act at once (the prediction then covers the state's age only); the Monte
     Carlo harness sets the middle of the latencies it draws (`montecarlo.harness_controller`),
-    the deploy configuration the robot's measured latency.
+    the deploy configuration the robot's measured latency;
+    cold_starts: thrusts, as multiples of the model's weight, of constant-thrust,
+    zero-vane guesses solved side by side with the warm start (`Controller.solve`;
+    empty: the warm start alone).
     """
 
     horizon: int = 20
@@ -135,6 +138,7 @@ class MPCConfig:
     mu_init: float = 1e-4
     compensate_delay: bool = True
     actuation_latency: float = 0.0
+    cold_starts: tuple = ()
 
     def __post_init__(self):
         def need(ok, name, rule):
@@ -158,6 +162,10 @@ class MPCConfig:
         need(isinstance(self.contact, contact.ContactConfig), "contact", "a ContactConfig")
         need(self.actuation_latency <= self.dt, "actuation_latency",
              f"at most one tick (dt = {self.dt})")
+        need(isinstance(self.cold_starts, tuple) and all(
+            isinstance(f, (int, float)) and np.isfinite(f) and f >= 0
+            for f in self.cold_starts), "cold_starts",
+             "a tuple of finite thrust-to-weight ratios >= 0")
         # the line search's own rules live in ILQRConfig, which names the field
         self.ilqr_config()
 
@@ -430,11 +438,45 @@ class Controller:
 
     def solve(self, x, data: ProblemData, cs: ControllerState) -> ilqr.ILQRSolution:
         """Stage 4: box-constrained FDDP from x, warm-started with the previous controls
-        and multipliers shifted by one knot."""
+        and multipliers shifted by one knot, and, side by side (vmap), from each of
+        `cold_starts` (constant thrust, zero vanes). The cheapest solution is kept
+        (`best_start`).
+
+        Why several starts: the problem is not convex (contact), and the warm start
+        stays in its local minimum. On a traverse trial whose robot later tipped over,
+        at the tick where its speed began to run away (0.65 m/s against 0.3, 5 deg of
+        forward pitch, descending to land), the warm plan landed and cost 4341; a
+        hover-thrust start solved with the same 2 iterations found a plan that stays in
+        flight, pitches back and slows to 0.56 m/s, at cost 2806, and one tick earlier
+        2189 against 4457 (benchmarks/results/ for the closed-loop effect)."""
         lower, upper = actuation.control_bounds(data.task.params, x.dtype)
-        U0 = jnp.clip(_shift(cs.U), lower, upper)
-        return ilqr.solve_box(self.problem, x, U0, lower, upper, data,
-                              self.config.ilqr_config(), multipliers=_shift(cs.multipliers))
+        U_warm = jnp.clip(_shift(cs.U), lower, upper)
+        multipliers = _shift(cs.multipliers)
+        config = self.config.ilqr_config()
+        if not self.config.cold_starts:
+            return ilqr.solve_box(self.problem, x, U_warm, lower, upper, data, config,
+                                  multipliers=multipliers)
+        params = data.task.params
+        weight = params.total_mass * params.gravity
+        cold = [jnp.clip(jnp.zeros_like(U_warm).at[:, 0].set(f * weight), lower, upper)
+                for f in self.config.cold_starts]
+        sols = jax.vmap(lambda U0: ilqr.solve_box(
+            self.problem, x, U0, lower, upper, data, config,
+            multipliers=multipliers))(jnp.stack([U_warm] + cold))
+        best = self.best_start(sols)
+        return jax.tree.map(lambda a: a[best], sols)
+
+    def best_start(self, sols: ilqr.ILQRSolution):
+        """Index of the solution to keep among those of several starts (leading axis):
+        the cheapest of those that are finite and within `violation_tolerance` of every
+        keep-out radius; where none is, the least violating finite one."""
+        violation = jnp.maximum(sols.max_violation - self.config.keep_out_margin, 0.0)
+        finite = ((sols.status != ilqr.ILQRStatus.NONFINITE) & jnp.isfinite(sols.cost)
+                  & jnp.isfinite(violation))
+        feasible = finite & (violation <= self.config.violation_tolerance)
+        score = jnp.where(feasible, sols.cost, jnp.inf)
+        fallback = jnp.argmin(jnp.where(finite, violation, jnp.inf))
+        return jnp.where(jnp.any(feasible), jnp.argmin(score), fallback)
 
     def choose_plan(self, sol: ilqr.ILQRSolution, usable, params: DashParams,
                     cs: ControllerState) -> Plan:

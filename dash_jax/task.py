@@ -96,8 +96,9 @@ class Weights:
         weights of Q_x; R, vane: thrust and vane-angle weights; QE: Q_E; term: terminal
         factor of every other entry; tatt: terminal factor of roll-pitch and their rates;
         tpos, tvel: terminal factors of x-y position and velocity (None: `term`); cap,
-        tau: the terminal capture term's weight and time constant (`Weights`). Heights,
-        yaw and the leg keep their weights. Weights are traced, so a sweep over knobs
+        tau: the terminal capture term's weight and time constant (`Weights`); yaw,
+        yawrate: the yaw and yaw-rate weights of Q_x. Heights and the leg keep their
+        weights. Weights are traced, so a sweep over knobs
         shares one compiled controller (benchmarks/gait_sweep.py,
         benchmarks/montecarlo_factors.py --knobs)."""
         unknown = set(knobs) - set(WEIGHT_KNOBS)
@@ -109,9 +110,9 @@ class Weights:
         tpos = term if k["tpos"] is None else k["tpos"]
         tvel = term if k["tvel"] is None else k["tvel"]
         q_x = state.tangent(position=(k["pos"], k["pos"], 60.0),
-                            rotation=(k["att"], k["att"], 2.0),
+                            rotation=(k["att"], k["att"], k["yaw"]),
                             velocity=(k["vel"], k["vel"], 0.0),
-                            body_rate=(k["rate"], k["rate"], 0.2))
+                            body_rate=(k["rate"], k["rate"], k["yawrate"]))
         terminal = terminal_factors(term, rotation=(k["tatt"], k["tatt"], term),
                                     body_rate=(k["tatt"], k["tatt"], term),
                                     position=(tpos, tpos, term),
@@ -125,7 +126,8 @@ class Weights:
 # the knobs of `Weights.tuned` and their values in `Weights.default()`
 WEIGHT_KNOBS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 30.0, "R": 0.02,
                 "vane": 1.0, "QE": 3.0, "term": 10.0, "tatt": 50.0, "tpos": 50.0,
-                "tvel": 200.0, "cap": 0.0, "tau": 0.5}
+                "tvel": 200.0, "cap": 0.0, "tau": 0.5,
+                "yaw": 2.0, "yawrate": 0.2}
 
 
 def terminal_factors(base: float = 10.0, energy: float | None = None, **parts):

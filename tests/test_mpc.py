@@ -134,7 +134,8 @@ def test_validation_errors(params, controller):
     ("tolerance", -1.0), ("line_search", ()), ("contact", None), ("al_penalty", 0.0),
     ("keep_out_margin", -0.1), ("violation_tolerance", float("inf")),
     ("max_reference_distance", 0.0), ("max_state_age", -1.0), ("fallback_descent", -1.0),
-    ("mu_init", 0.0), ("actuation_latency", -0.001), ("actuation_latency", 0.05)])
+    ("mu_init", 0.0), ("actuation_latency", -0.001), ("actuation_latency", 0.05),
+    ("cold_starts", (-1.0,)), ("cold_starts", [1.0]), ("cold_starts", (float("nan"),))])
 def test_config_rejects_every_bad_field(field, value):
     with pytest.raises(ValueError, match=field):
         mpc.MPCConfig(**{field: value})
@@ -319,3 +320,52 @@ def test_delay_compensation_predicts_with_the_sent_commands(params):
     y_bad, t_bad = controller.predict(task, bad, t, state_time, cs)
     np.testing.assert_array_equal(y_bad, cs.X[1])
     assert float(t_bad) == t
+
+
+def test_best_start_keeps_the_cheapest_feasible_solution():
+    """Among several starts' solutions: the cheapest within the violation tolerance of
+    every keep-out radius; non-finite ones never; where none is feasible, the least
+    violating finite one."""
+    controller = mpc.Controller(mpc.MPCConfig(cold_starts=(1.0, 0.5)))
+    margin, tol = controller.config.keep_out_margin, controller.config.violation_tolerance
+    ok, bad = ilqr.ILQRStatus.CONVERGED, ilqr.ILQRStatus.NONFINITE
+
+    def sols(cost, violation, status):
+        n = len(cost)
+        z = jnp.zeros(n)
+        return ilqr.ILQRSolution(z, z, z, z, jnp.asarray(cost, float),
+                                 jnp.asarray(status), z, margin + jnp.asarray(violation), z,
+                                 z, z, z)
+
+    pick = lambda *a: int(controller.best_start(sols(*a)))  # noqa: E731
+    assert pick([5.0, 3.0, 1.0], [0.0, 0.0, tol + 0.01], [ok, ok, ok]) == 1
+    assert pick([5.0, 3.0, 1.0], [0.0, 0.0, 0.5 * tol], [ok, ok, ok]) == 2
+    assert pick([5.0, np.nan, 4.0], [0.0, 0.0, 0.0], [ok, bad, ok]) == 2
+    assert pick([1.0, 2.0, 3.0], [0.3, 0.1, 0.2], [ok, ok, ok]) == 1
+    assert pick([1.0, 2.0, 3.0], [0.3, 0.1, 0.2], [ok, bad, ok]) == 2
+
+
+def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
+    """With `cold_starts`, the tick's solution is the cheapest of the warm start's and
+    each cold start's solution, each equal to its own solve (short horizon)."""
+    config = mpc.MPCConfig(horizon=6)
+    task = _hover_task(params)
+    x = state.make_state((0.0, 0.0, 1.2), quat.from_axis_angle(jnp.array([0.0, 1, 0]), 0.1),
+                         0.0, (0.4, 0.0, -0.5), (0.0, 0.5, 0.0), 0.0)
+    single = mpc.Controller(config)
+    multi = mpc.Controller(dataclasses.replace(config, cold_starts=(1.0, 0.3)))
+    cs = single.init(task, x)
+    # a warm plan far from hover: full thrust
+    cs = cs._replace(U=cs.U.at[:, 0].set(float(params.thrust_max)))
+    data = single.problem_data(task, 0.0)
+    solve = jax.jit(lambda c, x, cs: c.solve(x, data, cs), static_argnums=0)
+    warm = solve(single, x, cs)
+    best = solve(multi, x, cs)
+    weight = float(params.total_mass * params.gravity)
+    costs = [float(warm.cost)]
+    for f in (1.0, 0.3):
+        U = jnp.full_like(cs.U, 0.0).at[:, 0].set(f * weight)
+        costs.append(float(solve(single, x, cs._replace(U=U)).cost))
+    assert float(best.cost) == pytest.approx(min(costs), rel=1e-6)
+    assert float(best.cost) <= float(warm.cost)
+    assert len(set(np.round(costs, 6))) == 3  # the starts found different plans
