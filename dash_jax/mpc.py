@@ -31,6 +31,12 @@ Choices the paper leaves open, made here:
   iterations per tick), it crashed 50 of 50 hop and 47 of 50 fly Monte Carlo trials
   that the single-shooting start passes or survives (`montecarlo_baseline.py`, LCP
   plant, seeds 0 to 49), and in the ideal loop it hopped less.
+- Several starts (`MPCConfig.cold_starts`): besides the warm start, a constant
+  hover-thrust guess is solved side by side (vmap) every tick and the cheaper feasible
+  plan is executed. The contact problem has local minima: a warm plan that lands keeps
+  landing while a plan that stays in flight and pitches back costs half as much; the
+  fresh start finds the latter. This is the "several warm starts, cheaper plan kept"
+  lever of the robustness issue, with the cost as the only judge (no mode logic).
 - Delay compensation: the state a tick receives is `t - state_time` old, and the
   command it computes acts only `MPCConfig.actuation_latency` (an estimate) after the
   tick. The commands that act in between are known (the last two sent, kept in
@@ -120,7 +126,23 @@ class MPCConfig:
     the deploy configuration the robot's measured latency;
     cold_starts: thrusts, as multiples of the model's weight, of constant-thrust,
     zero-vane guesses solved side by side with the warm start (`Controller.solve`;
-    empty: the warm start alone).
+    empty: the warm start alone). Default one hover-thrust start: the Monte Carlo
+    harness (24 seeds per scenario, default distributions, same seeds) counted
+    successes / crashes hop 4 / 4, traverse 10 / 10, fly 12 / 0 against 2 / 5, 9 / 14,
+    12 / 0 for the warm start alone (`benchmarks/results/montecarlo_lcp_cold1_margin50_cpu.json`
+    against `montecarlo_lcp_default_cpu.json`; with no margin, `montecarlo_lcp_cold1_cpu.json`:
+    5 / 1, 9 / 7, 14 / 0, but the ideal-loop hop hovered). Adding a minimum-thrust start
+    as well (1.0, 0.0) gave traverse 7 successes and 8 crashes, with 13 keep-out
+    violations (its landing plans reach into the strip), so it is not the default. The
+    tick costs more (`benchmarks/results/mpc_step_cpu.json`);
+    cold_start_margin [cost units]: a cold start's plan replaces the warm start's only
+    where it costs at least this much less (`Controller.best_start`): hysteresis for plan
+    continuity, in the units of the task's cost (`task.Weights`). Without it the
+    ideal-loop hop hovered: at its fifth tick, before the first hop, the hover plan cost
+    13.8 less than the hop plan (198 against 212), and it stayed hovering; that was the
+    largest saving the hover start offered over 200 ticks of that hop, while on the
+    traverse runaway (`Controller.solve`) it saved 1500 to 2300. Relative margins (10 %,
+    20 %) were tried and judged by the Monte Carlo harness: they undid the gain.
     """
 
     horizon: int = 20
@@ -138,7 +160,8 @@ class MPCConfig:
     mu_init: float = 1e-4
     compensate_delay: bool = True
     actuation_latency: float = 0.0
-    cold_starts: tuple = ()
+    cold_starts: tuple = (1.0,)
+    cold_start_margin: float = 50.0
 
     def __post_init__(self):
         def need(ok, name, rule):
@@ -155,7 +178,7 @@ class MPCConfig:
             need(isinstance(value, (int, float)) and np.isfinite(value) and value > 0, name,
                  "a finite positive number")
         for name in ("tolerance", "keep_out_margin", "violation_tolerance",
-                     "fallback_descent", "actuation_latency"):
+                     "fallback_descent", "actuation_latency", "cold_start_margin"):
             value = getattr(self, name)
             need(isinstance(value, (int, float)) and np.isfinite(value) and value >= 0, name,
                  "a finite number >= 0")
@@ -467,14 +490,17 @@ class Controller:
         return jax.tree.map(lambda a: a[best], sols)
 
     def best_start(self, sols: ilqr.ILQRSolution):
-        """Index of the solution to keep among those of several starts (leading axis):
-        the cheapest of those that are finite and within `violation_tolerance` of every
-        keep-out radius; where none is, the least violating finite one."""
+        """Index of the solution to keep among those of several starts (leading axis, the
+        warm start first): the cheapest of those that are finite and within
+        `violation_tolerance` of every keep-out radius, the warm start's cost counted
+        `cold_start_margin` lower; where none is feasible, the least violating finite
+        one."""
         violation = jnp.maximum(sols.max_violation - self.config.keep_out_margin, 0.0)
         finite = ((sols.status != ilqr.ILQRStatus.NONFINITE) & jnp.isfinite(sols.cost)
                   & jnp.isfinite(violation))
         feasible = finite & (violation <= self.config.violation_tolerance)
-        score = jnp.where(feasible, sols.cost, jnp.inf)
+        discount = jnp.zeros_like(sols.cost).at[0].set(self.config.cold_start_margin)
+        score = jnp.where(feasible, sols.cost - discount, jnp.inf)
         fallback = jnp.argmin(jnp.where(finite, violation, jnp.inf))
         return jnp.where(jnp.any(feasible), jnp.argmin(score), fallback)
 

@@ -135,7 +135,8 @@ def test_validation_errors(params, controller):
     ("keep_out_margin", -0.1), ("violation_tolerance", float("inf")),
     ("max_reference_distance", 0.0), ("max_state_age", -1.0), ("fallback_descent", -1.0),
     ("mu_init", 0.0), ("actuation_latency", -0.001), ("actuation_latency", 0.05),
-    ("cold_starts", (-1.0,)), ("cold_starts", [1.0]), ("cold_starts", (float("nan"),))])
+    ("cold_starts", (-1.0,)), ("cold_starts", [1.0]), ("cold_starts", (float("nan"),)),
+    ("cold_start_margin", -0.1), ("cold_start_margin", float("inf"))])
 def test_config_rejects_every_bad_field(field, value):
     with pytest.raises(ValueError, match=field):
         mpc.MPCConfig(**{field: value})
@@ -324,9 +325,9 @@ def test_delay_compensation_predicts_with_the_sent_commands(params):
 
 def test_best_start_keeps_the_cheapest_feasible_solution():
     """Among several starts' solutions: the cheapest within the violation tolerance of
-    every keep-out radius; non-finite ones never; where none is feasible, the least
-    violating finite one."""
-    controller = mpc.Controller(mpc.MPCConfig(cold_starts=(1.0, 0.5)))
+    every keep-out radius, the warm start's (first) cost discounted by the margin;
+    non-finite ones never; where none is feasible, the least violating finite one."""
+    controller = mpc.Controller(mpc.MPCConfig(cold_starts=(1.0, 0.5), cold_start_margin=0.0))
     margin, tol = controller.config.keep_out_margin, controller.config.violation_tolerance
     ok, bad = ilqr.ILQRStatus.CONVERGED, ilqr.ILQRStatus.NONFINITE
 
@@ -337,26 +338,36 @@ def test_best_start_keeps_the_cheapest_feasible_solution():
                                  jnp.asarray(status), z, margin + jnp.asarray(violation), z,
                                  z, z, z)
 
-    pick = lambda *a: int(controller.best_start(sols(*a)))  # noqa: E731
+    def pick(*a, controller=controller):
+        return int(controller.best_start(sols(*a)))
+
     assert pick([5.0, 3.0, 1.0], [0.0, 0.0, tol + 0.01], [ok, ok, ok]) == 1
     assert pick([5.0, 3.0, 1.0], [0.0, 0.0, 0.5 * tol], [ok, ok, ok]) == 2
-    assert pick([5.0, np.nan, 4.0], [0.0, 0.0, 0.0], [ok, bad, ok]) == 2
+    assert pick([5.0, np.nan, 3.5], [0.0, 0.0, 0.0], [ok, bad, ok]) == 2
+    sticky = mpc.Controller(mpc.MPCConfig(cold_starts=(1.0, 0.5)))  # default margin
+    warm = 500.0 - sticky.config.cold_start_margin  # the warm start's score
+    assert pick([500.0, warm + 0.01, 900.0], [0.0] * 3, [ok] * 3, controller=sticky) == 0
+    assert pick([500.0, warm - 0.01, 900.0], [0.0] * 3, [ok] * 3, controller=sticky) == 1
     assert pick([1.0, 2.0, 3.0], [0.3, 0.1, 0.2], [ok, ok, ok]) == 1
     assert pick([1.0, 2.0, 3.0], [0.3, 0.1, 0.2], [ok, bad, ok]) == 2
 
 
 def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
-    """With `cold_starts`, the tick's solution is the cheapest of the warm start's and
-    each cold start's solution, each equal to its own solve (short horizon)."""
+    """With `cold_starts`, the tick's solution is the cheapest of the warm start's
+    (its cost discounted by the margin) and each cold start's solution, each equal to
+    its own solve (short horizon)."""
     config = mpc.MPCConfig(horizon=6)
     task = _hover_task(params)
     x = state.make_state((0.0, 0.0, 1.2), quat.from_axis_angle(jnp.array([0.0, 1, 0]), 0.1),
                          0.0, (0.4, 0.0, -0.5), (0.0, 0.5, 0.0), 0.0)
-    single = mpc.Controller(config)
-    multi = mpc.Controller(dataclasses.replace(config, cold_starts=(1.0, 0.3)))
+    single = mpc.Controller(dataclasses.replace(config, cold_starts=()))
+    multi = mpc.Controller(dataclasses.replace(config, cold_starts=(1.0, 0.3),
+                                               cold_start_margin=0.0))
     cs = single.init(task, x)
-    # a warm plan far from hover: full thrust
-    cs = cs._replace(U=cs.U.at[:, 0].set(float(params.thrust_max)))
+    # a warm plan far from hover: idle thrust, vanes at their stops
+    vmax = float(params.vane_angle_max)
+    cs = cs._replace(U=jnp.tile(jnp.array([float(params.thrust_min), vmax, vmax, -vmax, vmax]),
+                                (config.horizon, 1)))
     data = single.problem_data(task, 0.0)
     solve = jax.jit(lambda c, x, cs: c.solve(x, data, cs), static_argnums=0)
     warm = solve(single, x, cs)
@@ -366,6 +377,7 @@ def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
     for f in (1.0, 0.3):
         U = jnp.full_like(cs.U, 0.0).at[:, 0].set(f * weight)
         costs.append(float(solve(single, x, cs._replace(U=U)).cost))
-    assert float(best.cost) == pytest.approx(min(costs), rel=1e-6)
-    assert float(best.cost) <= float(warm.cost)
+    discounted = [costs[0] * (1 - multi.config.cold_start_margin)] + costs[1:]
+    assert float(best.cost) == pytest.approx(costs[int(np.argmin(discounted))], rel=1e-6)
+    assert float(best.cost) < float(warm.cost), costs  # a cold start won here
     assert len(set(np.round(costs, 6))) == 3  # the starts found different plans
