@@ -468,10 +468,11 @@ class Controller:
         Why several starts: the problem is not convex (contact), and the warm start
         stays in its local minimum. On a traverse trial whose robot later tipped over,
         at the tick where its speed began to run away (0.65 m/s against 0.3, 5 deg of
-        forward pitch, descending to land), the warm plan landed and cost 4341; a
-        hover-thrust start solved with the same 2 iterations found a plan that stays in
-        flight, pitches back and slows to 0.56 m/s, at cost 2806, and one tick earlier
-        2189 against 4457 (benchmarks/results/ for the closed-loop effect)."""
+        forward pitch, descending to land), the closed loop's warm plan cost 4341;
+        re-solved offline from a hover-thrust start with the same 2 iterations, the plan
+        stays in flight, pitches back and slows to 0.56 m/s, at cost 2806 (one tick
+        earlier 2189 against 4457); 30 iterations from a landing plan kept landing. The
+        closed-loop effect is in `MPCConfig`'s docstring."""
         lower, upper = actuation.control_bounds(data.task.params, x.dtype)
         U_warm = jnp.clip(_shift(cs.U), lower, upper)
         multipliers = _shift(cs.multipliers)
