@@ -467,12 +467,13 @@ class Controller:
 
         Why several starts: the problem is not convex (contact), and the warm start
         stays in its local minimum. On a traverse trial whose robot later tipped over,
-        at the tick where its speed began to run away (0.65 m/s against 0.3, 5 deg of
-        forward pitch, descending to land), the closed loop's warm plan cost 4341;
-        re-solved offline from a hover-thrust start with the same 2 iterations, the plan
-        stays in flight, pitches back and slows to 0.56 m/s, at cost 2806 (one tick
-        earlier 2189 against 4457); 30 iterations from a landing plan kept landing. The
-        closed-loop effect is in `MPCConfig`'s docstring."""
+        as its speed began to run away (0.61 m/s against 0.3, 6 deg of forward pitch),
+        the closed loop's warm plan cost 4457; re-solved offline from a hover-thrust
+        start with the same 2 iterations, the plan stays in flight, pitches back and
+        holds 0.60 m/s, at cost 2189. One tick later the hover start landed as well
+        (5760 against 4341) and only a pitch-back start found a cheaper plan (2806);
+        30 iterations from a plan that lands kept landing. The closed-loop effect is in
+        `MPCConfig`'s docstring."""
         lower, upper = actuation.control_bounds(data.task.params, x.dtype)
         U_warm = jnp.clip(_shift(cs.U), lower, upper)
         multipliers = _shift(cs.multipliers)
