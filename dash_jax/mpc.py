@@ -140,8 +140,9 @@ class MPCConfig:
     continuity, in the units of the task's cost (`task.Weights`). Without it the
     ideal-loop hop hovered: at its fifth tick, before the first hop, the hover plan cost
     13.8 less than the hop plan (198 against 212), and it stayed hovering; that was the
-    largest saving the hover start offered over 200 ticks of that hop, while on the
-    traverse runaway (`Controller.solve`) it saved 1500 to 2300. Relative margins (10 %,
+    largest saving the hover start offered over 200 ticks of that hop, while at the
+    traverse runaway (`Controller.solve`) a better start saved about 3000 (same state,
+    same weights: 5760 against 2806 with 2 iterations). Relative margins (10 %,
     20 %) were tried and judged by the Monte Carlo harness: they undid the gain.
     """
 
@@ -466,13 +467,13 @@ class Controller:
         (`best_start`).
 
         Why several starts: the problem is not convex (contact), and the warm start
-        stays in its local minimum. On a traverse trial whose robot later tipped over,
-        as its speed began to run away (0.61 m/s against 0.3, 6 deg of forward pitch),
-        the closed loop's warm plan cost 4457; re-solved offline from a hover-thrust
-        start with the same 2 iterations, the plan stays in flight, pitches back and
-        holds 0.60 m/s, at cost 2189. One tick later the hover start landed as well
-        (5760 against 4341) and only a pitch-back start found a cheaper plan (2806);
-        30 iterations from a plan that lands kept landing. The closed-loop effect is in
+        stays in its local minimum. States of a traverse trial whose speed ran away
+        (0.65 m/s against 0.3, 5 deg of forward pitch, descending), re-solved offline
+        with 30 iterations: from a hover-thrust start the plan lands and accelerates
+        (cost 4326), from a full-thrust start it stays in flight, pitches back and slows
+        to 0.34 m/s (1295). With 2 iterations, one tick earlier, the hover start found a
+        flight plan that pitches back (2189; the closed loop logged 4457, with that run's
+        own weights). The closed-loop effect is in
         `MPCConfig`'s docstring."""
         lower, upper = actuation.control_bounds(data.task.params, x.dtype)
         U_warm = jnp.clip(_shift(cs.U), lower, upper)
