@@ -97,6 +97,8 @@ def main(argv=None):
     parser.add_argument("--iterations", type=int, default=None,
                         help="iLQR iterations per tick (default: MPCConfig's); the label "
                              "gains _it<N>")
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="seeds first .. first + trials - 1 (the label gains _from<N>)")
     parser.add_argument("--cold-starts", type=float, nargs="*", default=None,
                         help="MPCConfig.cold_starts (thrust-to-weight ratios of the extra "
                              "starts; default MPCConfig's); the label gains _cold<F>_...")
@@ -112,7 +114,8 @@ def main(argv=None):
     label = args.plant + ("" if args.controller == "current" else f"_{args.controller}") + (
         "" if args.iterations is None else f"_it{args.iterations}") + (
         "" if args.cold_starts is None
-        else "_cold" + "_".join(f"{f:g}" for f in args.cold_starts))
+        else "_cold" + "_".join(f"{f:g}" for f in args.cold_starts)) + (
+        f"_from{args.first_seed}" if args.first_seed else "")
     args.out = output_dir(args)  # one folder for every write below, smoke runs included
     reports = args.reports or os.path.join(args.out, "montecarlo_reports")
     out = {"plant": args.plant, "trials": trials, "controller": args.controller,
@@ -125,7 +128,7 @@ def main(argv=None):
             print(f"{name}: {done}/{total} trials, success {rep['success_rate']:.3f}, "
                   f"crashes {rep['crash_rate']:.3f}, {rep['wall_s']:.0f} s", flush=True)
 
-        rep = montecarlo.run(name, trials, 0, duration, config, controller,
+        rep = montecarlo.run(name, trials, args.first_seed, duration, config, controller,
                              batch=args.batch, out_dir=os.path.join(reports, label),
                              progress=progress)
         out["scenarios"][name] = {
