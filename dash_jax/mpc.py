@@ -131,7 +131,10 @@ class MPCConfig:
     successes / crashes hop 4 / 4, traverse 10 / 10, fly 12 / 0 against 2 / 5, 9 / 14,
     12 / 0 for the warm start alone (`benchmarks/results/montecarlo_lcp_cold1_margin50_cpu.json`
     against `montecarlo_lcp_default_cpu.json`; with no margin, `montecarlo_lcp_cold1_cpu.json`:
-    5 / 1, 9 / 7, 14 / 0, but the ideal-loop hop hovered). Adding a minimum-thrust start
+    5 / 1, 9 / 7, 14 / 0, but the ideal-loop hop hovered); seeds 24 to 47 gave hop 8 / 2
+    against 6 / 7 and traverse 7 / 13 against 7 / 11 (`*_from24_cpu.json`): over 48 seeds
+    hop crashes halve (12 -> 6), traverse is unchanged within what they can tell (25 ->
+    23). Adding a minimum-thrust start
     as well (1.0, 0.0) gave traverse 7 successes and 8 crashes, with 13 keep-out
     violations (its landing plans reach into the strip), so it is not the default. The
     tick costs more (`benchmarks/results/mpc_step_cpu.json`);
