@@ -34,8 +34,8 @@ Choices the paper leaves open, made here:
 - Several starts (`MPCConfig.cold_starts`): besides the warm start, a constant
   hover-thrust guess is solved side by side (vmap) every tick and the cheaper feasible
   plan is executed. The contact problem has local minima: a warm plan that lands keeps
-  landing while a plan that stays in flight and pitches back costs half as much; the
-  fresh start finds the latter. This is the "several warm starts, cheaper plan kept"
+  landing while a plan that stays in flight and pitches back can cost a third as much;
+  a fresh start can find the latter. This is the "several warm starts, cheaper plan kept"
   lever of the robustness issue, with the cost as the only judge (no mode logic).
 - Delay compensation: the state a tick receives is `t - state_time` old, and the
   command it computes acts only `MPCConfig.actuation_latency` (an estimate) after the
