@@ -134,10 +134,9 @@ class MPCConfig:
     5 / 1, 9 / 7, 14 / 0, but the ideal-loop hop hovered); seeds 24 to 47 gave hop 8 / 2
     against 6 / 7 and traverse 7 / 13 against 7 / 11 (`*_from24_cpu.json`): over 48 seeds
     hop crashes halve (12 -> 6), traverse is unchanged within what they can tell (25 ->
-    23). Adding a minimum-thrust start
-    as well (1.0, 0.0) gave traverse 7 successes and 8 crashes, with 13 keep-out
-    violations (its landing plans reach into the strip), so it is not the default. The
-    tick costs more (`benchmarks/results/mpc_step_cpu.json`);
+    23). Adding a minimum-thrust start as well (1.0, 0.0) gave traverse 7 successes and
+    8 crashes, with 13 keep-out violations (its landing plans reach into the strip), so
+    it is not the default. The tick costs more (`benchmarks/results/mpc_step_cpu.json`);
     cold_start_margin [cost units]: a cold start's plan replaces the warm start's only
     where it costs at least this much less (`Controller.best_start`): hysteresis for plan
     continuity, in the units of the task's cost (`task.Weights`). Without it the
@@ -371,12 +370,18 @@ class Controller:
                 raise ValueError(f"state must have shape ({state.NX},), got {np.shape(x)}")
         return self
 
-    def fallback_controls(self, params: DashParams, dtype=float):
-        """[N, 5]: upright gentle descent (thrust below weight by fallback_descent)."""
-        t = params.total_mass * (params.gravity - self.config.fallback_descent)
-        t = jnp.clip(t, params.thrust_min, params.thrust_max)
+    def constant_thrust_controls(self, params: DashParams, thrust, dtype=float):
+        """[N, 5]: propeller thrust T_p [N] (clipped to its bounds) at every knot, vanes at
+        zero. Serves the cold controller state, the cold starts and the fallback."""
+        t = jnp.clip(thrust, params.thrust_min, params.thrust_max)
         u = jnp.zeros(actuation.NU, dtype).at[0].set(t)
         return jnp.tile(u, (self.config.horizon, 1))
+
+    def fallback_controls(self, params: DashParams, dtype=float):
+        """[N, 5]: upright gentle descent (thrust below weight by fallback_descent)."""
+        return self.constant_thrust_controls(
+            params, params.total_mass * (params.gravity - self.config.fallback_descent),
+            dtype)
 
     def init(self, task: Task, x0, t=0.0) -> ControllerState:
         """A cold controller state: hover-thrust controls rolled out from x0 (or from a
@@ -385,9 +390,7 @@ class Controller:
         dtype = x0.dtype
         params = task.params
         N = self.config.horizon
-        hover = jnp.clip(params.total_mass * params.gravity, params.thrust_min,
-                         params.thrust_max)
-        U = jnp.tile(jnp.zeros(actuation.NU, dtype).at[0].set(hover), (N, 1))
+        U = self.constant_thrust_controls(params, params.total_mass * params.gravity, dtype)
         x_safe = jnp.where(state.is_valid(x0), x0, state.make_state(dtype=dtype))
         X = ilqr.rollout(self.problem, x_safe, U, self.problem_data(task, t, dtype))
         nc = len(task_lib.KEEP_OUT_FRAMES) * task.obstacles.radius.shape[0]
@@ -476,8 +479,7 @@ class Controller:
         (cost 4326), from a full-thrust start it stays in flight, pitches back and slows
         to 0.34 m/s (1295). With 2 iterations, one tick earlier, the hover start found a
         flight plan that pitches back (2189; the closed loop logged 4457, with that run's
-        own weights). The closed-loop effect is in
-        `MPCConfig`'s docstring."""
+        own weights). The closed-loop effect is in `MPCConfig`'s docstring."""
         lower, upper = actuation.control_bounds(data.task.params, x.dtype)
         U_warm = jnp.clip(_shift(cs.U), lower, upper)
         multipliers = _shift(cs.multipliers)
@@ -487,7 +489,7 @@ class Controller:
                                   multipliers=multipliers)
         params = data.task.params
         weight = params.total_mass * params.gravity
-        cold = [jnp.clip(jnp.zeros_like(U_warm).at[:, 0].set(f * weight), lower, upper)
+        cold = [self.constant_thrust_controls(params, f * weight, x.dtype)
                 for f in self.config.cold_starts]
         sols = jax.vmap(lambda U0: ilqr.solve_box(
             self.problem, x, U0, lower, upper, data, config,

@@ -372,12 +372,12 @@ def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
     solve = jax.jit(lambda c, x, cs: c.solve(x, data, cs), static_argnums=0)
     warm = solve(single, x, cs)
     best = solve(multi, x, cs)
-    weight = float(params.total_mass * params.gravity)
+    weight = params.total_mass * params.gravity
     costs = [float(warm.cost)]
     for f in (1.0, 0.3):
-        U = jnp.full_like(cs.U, 0.0).at[:, 0].set(f * weight)
+        U = single.constant_thrust_controls(params, f * weight, x.dtype)
         costs.append(float(solve(single, x, cs._replace(U=U)).cost))
-    discounted = [costs[0] * (1 - multi.config.cold_start_margin)] + costs[1:]
+    discounted = [costs[0] - multi.config.cold_start_margin] + costs[1:]
     assert float(best.cost) == pytest.approx(costs[int(np.argmin(discounted))], rel=1e-6)
     assert float(best.cost) < float(warm.cost), costs  # a cold start won here
     assert len(set(np.round(costs, 6))) == 3  # the starts found different plans
