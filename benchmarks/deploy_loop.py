@@ -98,8 +98,10 @@ def main(argv=None):
     if os.path.exists(path):
         result = sim.SimResult.load(path)
         summary = metrics.summarize(result.window(result.t <= duration))
+        summary.update(scenarios.recentre(result.window(result.t <= duration)))
         out["plant_summary"] = {k: summary[k] for k in (
-            "crashed", "hops", "hops_per_s", "max_tilt_deg", "horizontal_drift_m")}
+            "crashed", "hops", "hops_per_s", "max_tilt_deg", "horizontal_drift_m",
+            "recentre_error_m")}
         out["hop_checks"] = {k: {"value": v, "passed": ok}
                              for k, (v, ok) in scenarios.check("hop", summary).items()}
     out["offline_tick"] = offline_ticks(data, 20 if args.smoke else 300)

@@ -8,6 +8,7 @@
     python benchmarks/montecarlo_baseline.py --controller baseline    # the loop before
                                                                       # issue 13's levers
     python benchmarks/montecarlo_baseline.py --iterations 2           # 2 per tick
+    python benchmarks/montecarlo_baseline.py --mpc thrust_gain_rate=0 # any MPCConfig field
 
 Runs `montecarlo.run` with the default distributions (`montecarlo.Distributions`) and
 the default controller for each scenario, seeds 0 .. trials - 1, and writes
@@ -24,6 +25,7 @@ file in the same folder when that file has the same plant, controller and trial 
 """
 
 import argparse
+import ast
 import json
 import os
 import sys
@@ -37,7 +39,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
 
-from dash_jax import montecarlo, plants  # noqa: E402
+from dash_jax import montecarlo, mpc, plants  # noqa: E402
 
 KINDS = {"lcp": plants.LCPPlant, "mjx": plants.MJXPlant, "mujoco": plants.MuJoCoPlant}
 # the controller and loop options of each --controller choice
@@ -102,20 +104,31 @@ def main(argv=None):
     parser.add_argument("--cold-starts", type=float, nargs="*", default=None,
                         help="MPCConfig.cold_starts (thrust-to-weight ratios of the extra "
                              "starts; default MPCConfig's); the label gains _cold<F>_...")
+    parser.add_argument("--mpc", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="other MPCConfig fields (Python literals), e.g. "
+                             "thrust_gain_rate=0; the label gains _<field><value>")
     args = parser.parse_args(argv)
     trials = 2 if args.smoke else args.trials
+    extra = {}
+    for item in args.mpc:
+        field, _, value = item.partition("=")
+        if field not in mpc.MPCConfig.__dataclass_fields__ or not value:
+            raise SystemExit(f"--mpc {item!r}: expected FIELD=VALUE with an MPCConfig field")
+        extra[field] = ast.literal_eval(value)
     mpc_options, loop_options = CONTROLLERS[args.controller]
     if args.iterations is not None:
         mpc_options = {**mpc_options, "iterations": args.iterations}
     if args.cold_starts is not None:
         mpc_options = {**mpc_options, "cold_starts": tuple(args.cold_starts)}
+    mpc_options = {**mpc_options, **extra}
     config = montecarlo.loop_config(plant_kind=KINDS[args.plant](), **loop_options)
     controller = montecarlo.harness_controller(**mpc_options)
     label = args.plant + ("" if args.controller == "current" else f"_{args.controller}") + (
         "" if args.iterations is None else f"_it{args.iterations}") + (
         "" if args.cold_starts is None
         else "_cold" + "_".join(f"{f:g}" for f in args.cold_starts)) + (
-        f"_from{args.first_seed}" if args.first_seed else "")
+        f"_from{args.first_seed}" if args.first_seed else "") + "".join(
+        f"_{k}{v}" for k, v in extra.items())
     args.out = output_dir(args)  # one folder for every write below, smoke runs included
     reports = args.reports or os.path.join(args.out, "montecarlo_reports")
     out = {"plant": args.plant, "trials": trials, "controller": args.controller,

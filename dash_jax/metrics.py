@@ -159,9 +159,20 @@ def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
     }
 
 
+def settle_error(result, since: float) -> float:
+    """[m] the largest horizontal distance from the reference from time `since` [s] to
+    the end of the run (the last sample where `since` is later)."""
+    t = np.asarray(result.t)
+    keep = t >= min(since, t[-1])
+    err = state.position(result.X[keep])[:, :2] - np.asarray(result.reference)[keep, :2]
+    value = float(np.max(np.linalg.norm(err, axis=1)))
+    return value if np.isfinite(value) else float("inf")
+
+
 def _finite_or_none(value):
     return float(value) if np.isfinite(value) else None
 
 
 __all__ = ["MIN_FLIGHT", "CRASH_TILT", "CRASH_REASONS", "crash", "contact_phases", "tilt",
-           "injected_effort", "cumulative_effort", "passage", "status_counts", "summarize"]
+           "injected_effort", "cumulative_effort", "passage", "status_counts", "summarize",
+           "settle_error"]

@@ -296,14 +296,15 @@ class Runner:
 
 
 def evaluate(name: str, trial: Trial, sc, result: sim.SimResult) -> dict:
-    """Summary, checks and outcome of one trial's run (`scenarios.evaluate`)."""
-    summary = scenarios.evaluate(name, result, sc)
+    """Summary, checks and outcome of one trial's run (`scenarios.evaluate`, with the
+    trial's push)."""
+    summary = scenarios.evaluate(name, result, sc, [trial.factors["push_time"]])
     failed = [k for k, c in summary["checks"].items() if not c["passed"]]
     return {"seed": trial.seed, "success": not failed, "crashed": summary["crashed"],
             "crash_reason": summary["crash_reason"], "failed_checks": failed,
             "factors": trial.factors,
             "metrics": {k: summary[k] for k in (
-                "hops_per_s", "max_tilt_deg", "horizontal_drift_m",
+                "hops_per_s", "max_tilt_deg", "horizontal_drift_m", "recentre_error_m",
                 "steady_position_error_m", "steady_velocity_rms_mps",
                 "keep_out_violation_m", "min_body_clearance_m", "injected_effort_Ns",
                 "crash_time_s")}}

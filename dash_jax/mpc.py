@@ -57,8 +57,14 @@ Choices the paper leaves open, made here:
   is left) or an upright gentle-descent command, and reports the reason in
   `ControlInfo.status`.
 
-`Controller.step` runs six stages, each a method: `check_inputs`, `predict`,
-`govern_reference`, `solve`, `choose_plan` (solution or fallback) and `status`.
+- Estimation (`estimation`; both off by default, measured in `MPCConfig`): a thrust
+  gain learnt from the last plan's one-tick prediction error in flight (`estimate`),
+  and a predict-correct blend of the predicted state with the last plan's prediction in
+  flight (`filter`).
+
+`Controller.step` runs eight stages, each a method: `check_inputs`, `predict`,
+`estimate`, `filter`, `govern_reference`, `solve`, `choose_plan` (solution or fallback)
+and `status`.
 """
 
 from __future__ import annotations
@@ -72,7 +78,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dash_jax import actuation, contact, dynamics, ilqr, quat, state
+from dash_jax import actuation, contact, dynamics, estimation, ilqr, quat, state
 from dash_jax import task as task_lib
 from dash_jax.params import DashParams
 from dash_jax.task import Task
@@ -145,7 +151,22 @@ class MPCConfig:
     largest saving the hover start offered over 200 ticks of that hop, while at the
     traverse runaway (`Controller.solve`) a better start saved about 3000 (same state,
     same weights: 5760 against 2806 with 2 iterations). Relative margins (10 %,
-    20 %) were tried and judged by the Monte Carlo harness: they undid the gain.
+    20 %) were tried and judged by the Monte Carlo harness: they undid the gain;
+    thrust_gain_rate: the step of the online thrust gain estimate (`estimation`; 0: off,
+    the model's thrust as identified), thrust_gain_limits (k_min, k_max) its range.
+    Off by default: the estimate is right (a fly run with a 10 % heavier robot settles at
+    0.909 = 1 / 1.1 within 2 s, `tests/test_estimation.py` checks convergence), but the
+    Monte Carlo harness (24 seeds, default distributions) did not get better with it:
+    rate 0.1 hop 5 / 8, traverse 9 / 12, fly 12 / 0 (successes / crashes) against 4 / 4,
+    10 / 10, 12 / 0 off; rate 0.03 traverse 7 / 10
+    (`benchmarks/results/montecarlo_lcp_thrust_gain_rate{0.1,0.03}_cpu.json`). The
+    feedback already absorbs a steady thrust error (fly with the 10 % heavier robot:
+    velocity RMS 0.015 m/s with and without it); it is there for a robot whose thrust
+    drifts (a battery's sag), to be judged on it;
+    return_time [s], return_speed [m/s]: the horizontal reference velocity gains the
+    robot's offset from the reference's first knot over return_time, at most
+    return_speed (0: off), so the plan that heads back to a hold point at that speed
+    pays no velocity cost (`govern_reference`).
     """
 
     horizon: int = 20
@@ -165,6 +186,11 @@ class MPCConfig:
     actuation_latency: float = 0.0
     cold_starts: tuple = (1.0,)
     cold_start_margin: float = 50.0
+    thrust_gain_rate: float = 0.0
+    thrust_gain_limits: tuple = (0.8, 1.25)
+    return_time: float = 0.0
+    return_speed: float = 0.3
+    state_filter: tuple = (0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self):
         def need(ok, name, rule):
@@ -181,13 +207,24 @@ class MPCConfig:
             need(isinstance(value, (int, float)) and np.isfinite(value) and value > 0, name,
                  "a finite positive number")
         for name in ("tolerance", "keep_out_margin", "violation_tolerance",
-                     "fallback_descent", "actuation_latency", "cold_start_margin"):
+                     "fallback_descent", "actuation_latency", "cold_start_margin",
+                     "return_time", "return_speed"):
             value = getattr(self, name)
             need(isinstance(value, (int, float)) and np.isfinite(value) and value >= 0, name,
                  "a finite number >= 0")
         need(isinstance(self.contact, contact.ContactConfig), "contact", "a ContactConfig")
         need(self.actuation_latency <= self.dt, "actuation_latency",
              f"at most one tick (dt = {self.dt})")
+        need(isinstance(self.thrust_gain_rate, (int, float))
+             and 0.0 <= self.thrust_gain_rate <= 1.0, "thrust_gain_rate", "in [0, 1]")
+        lim = self.thrust_gain_limits
+        need(isinstance(lim, tuple) and len(lim) == 2 and all(
+            isinstance(v, (int, float)) and np.isfinite(v) for v in lim)
+             and 0.0 < lim[0] <= 1.0 <= lim[1], "thrust_gain_limits",
+             "a tuple (k_min, k_max) with 0 < k_min <= 1 <= k_max")
+        need(isinstance(self.state_filter, tuple) and len(self.state_filter) == 4 and all(
+            isinstance(v, (int, float)) and 0.0 <= v <= 1.0 for v in self.state_filter),
+             "state_filter", "a tuple of 4 weights in [0, 1]")
         need(isinstance(self.cold_starts, tuple) and all(
             isinstance(f, (int, float)) and np.isfinite(f) and f >= 0
             for f in self.cold_starts), "cold_starts",
@@ -205,11 +242,13 @@ class MPCConfig:
 # the optimal control problem
 # --------------------------------------------------------------------------------------
 class ProblemData(NamedTuple):
-    """The traced data of one solve: the task and X_ref [N+1, 15], its reference states
-    at the knots (`task.reference_states`)."""
+    """The traced data of one solve: the task, X_ref [N+1, 15], its reference states
+    at the knots (`task.reference_states`), and the thrust gain the model's commands
+    are scaled by (`estimation`; 1: the nominal model)."""
 
     task: Task
     X_ref: jnp.ndarray
+    thrust_gain: jnp.ndarray = 1.0
 
 
 @functools.lru_cache(maxsize=16)
@@ -241,8 +280,9 @@ def make_problem(config: MPCConfig) -> ilqr.Problem:
                                 jnp.sqrt(2.0 * w.capture[0]) * capture])
 
     def dynamics_fn(x, u, k, data: ProblemData):
-        x_next, _ = contact.actuated_step(data.task.params, x, u, config.dt,
-                                          data.task.terrain, config.contact)
+        x_next, _ = contact.actuated_step(data.task.params, x,
+                                          estimation.scaled_control(u, data.thrust_gain),
+                                          config.dt, data.task.terrain, config.contact)
         return x_next
 
     def constraints(x, u, k, data: ProblemData):
@@ -280,7 +320,8 @@ class Command(NamedTuple):
 class ControllerState(NamedTuple):
     """Carried between ticks. U [N, 5] and X [N+1, 15]: the last plan; multipliers
     [N, nc]; age: ticks since the last good solve; t: time of the last tick [s];
-    sent [2, 5]: the controls of the last two commands, newest first (`predict`)."""
+    sent [2, 5]: the controls of the last two commands, newest first (`predict`);
+    thrust_gain: the model's thrust gain estimate (`estimation`, 1 at the start)."""
 
     U: jnp.ndarray
     X: jnp.ndarray
@@ -288,13 +329,15 @@ class ControllerState(NamedTuple):
     age: jnp.ndarray
     t: jnp.ndarray
     sent: jnp.ndarray
+    thrust_gain: jnp.ndarray
 
 
 class ControlInfo(NamedTuple):
     """X [N+1, 15], U [N, 5]: the plan; contact [N+1] bool: predicted foot contact
     (foot within `CONTACT_DISTANCE` of the terrain) at each knot; cost; solver_status
     (ILQRStatus); iterations; max_violation [m]: the plan's deepest entry into a keep-out
-    sphere of the true radius (inf on a fallback); status (ControlStatus)."""
+    sphere of the true radius (inf on a fallback); status (ControlStatus); thrust_gain:
+    the gain the plan's model used (`estimation`)."""
 
     X: jnp.ndarray
     U: jnp.ndarray
@@ -304,6 +347,7 @@ class ControlInfo(NamedTuple):
     iterations: jnp.ndarray
     max_violation: jnp.ndarray
     status: jnp.ndarray
+    thrust_gain: jnp.ndarray
 
 
 class InputCheck(NamedTuple):
@@ -377,11 +421,12 @@ class Controller:
         u = jnp.zeros(actuation.NU, dtype).at[0].set(t)
         return jnp.tile(u, (self.config.horizon, 1))
 
-    def fallback_controls(self, params: DashParams, dtype=float):
-        """[N, 5]: upright gentle descent (thrust below weight by fallback_descent)."""
+    def fallback_controls(self, params: DashParams, dtype=float, thrust_gain=1.0):
+        """[N, 5]: upright gentle descent (thrust below weight by fallback_descent, the
+        model's thrust divided by the thrust gain estimate)."""
         return self.constant_thrust_controls(
-            params, params.total_mass * (params.gravity - self.config.fallback_descent),
-            dtype)
+            params, params.total_mass * (params.gravity - self.config.fallback_descent)
+            / thrust_gain, dtype)
 
     def init(self, task: Task, x0, t=0.0) -> ControllerState:
         """A cold controller state: hover-thrust controls rolled out from x0 (or from a
@@ -395,7 +440,8 @@ class Controller:
         X = ilqr.rollout(self.problem, x_safe, U, self.problem_data(task, t, dtype))
         nc = len(task_lib.KEEP_OUT_FRAMES) * task.obstacles.radius.shape[0]
         return ControllerState(U, X, jnp.zeros((N, nc), dtype), jnp.asarray(0),
-                               jnp.asarray(t, dtype), jnp.tile(U[0], (2, 1)))
+                               jnp.asarray(t, dtype), jnp.tile(U[0], (2, 1)),
+                               jnp.asarray(1.0, dtype))
 
     def problem_data(self, task: Task, t, dtype=float) -> ProblemData:
         """The solver's data at time t [s]: the task and its reference at the knots."""
@@ -432,8 +478,9 @@ class Controller:
 
         def advance(x, step):
             u, dt = step
-            x_next, info = contact.actuated_step(task.params, x, u, jnp.maximum(dt, 1e-9),
-                                                 task.terrain, cfg.contact)
+            x_next, info = contact.actuated_step(
+                task.params, x, estimation.scaled_control(u, cs.thrust_gain),
+                jnp.maximum(dt, 1e-9), task.terrain, cfg.contact)
             ok = (dt > 1e-6) & (info.status == contact.StepStatus.OK)
             return jnp.where(ok, x_next, x), None
 
@@ -457,6 +504,12 @@ class Controller:
         dist = jnp.linalg.norm(offset, axis=1, keepdims=True)
         scale = jnp.minimum(1.0, cfg.max_reference_distance / jnp.maximum(dist, 1e-9))
         X_ref = state.replace(X_ref, position=state.position(x)[None] + scale * offset)
+        if cfg.return_time > 0:
+            back = offset[0, :2] * scale[0] / cfg.return_time
+            speed = jnp.linalg.norm(back)
+            back = back * jnp.minimum(1.0, cfg.return_speed / jnp.maximum(speed, 1e-9))
+            v_ref = state.velocity(X_ref).at[:, :2].add(back[None])
+            X_ref = state.replace(X_ref, velocity=v_ref)
         q_now, v_now = state.split(x)
         e_now = dynamics.mechanical_energy(params, q_now, v_now)
         e_span = params.total_mass * params.gravity * cfg.max_reference_distance
@@ -488,7 +541,7 @@ class Controller:
             return ilqr.solve_box(self.problem, x, U_warm, lower, upper, data, config,
                                   multipliers=multipliers)
         params = data.task.params
-        weight = params.total_mass * params.gravity
+        weight = params.total_mass * params.gravity / data.thrust_gain
         cold = [self.constant_thrust_controls(params, f * weight, x.dtype)
                 for f in self.config.cold_starts]
         sols = jax.vmap(lambda U0: ilqr.solve_box(
@@ -513,7 +566,7 @@ class Controller:
         return jnp.where(jnp.any(feasible), jnp.argmin(score), fallback)
 
     def choose_plan(self, sol: ilqr.ILQRSolution, usable, params: DashParams,
-                    cs: ControllerState) -> Plan:
+                    cs: ControllerState, thrust_gain=1.0) -> Plan:
         """Stage 5: the solution if the inputs were usable and it is finite; otherwise the
         previous plan shifted by one knot, or the gentle descent once that is used up."""
         solved = usable & (sol.status != ilqr.ILQRStatus.NONFINITE) & jnp.all(
@@ -521,9 +574,38 @@ class Controller:
         lower, upper = actuation.control_bounds(params, cs.U.dtype)
         shifted = jnp.clip(_shift(cs.U), lower, upper)
         fallback_U = jnp.where(cs.age < self.config.horizon - 1, shifted,
-                               self.fallback_controls(params, cs.U.dtype))
+                               self.fallback_controls(params, cs.U.dtype, thrust_gain))
         return Plan(jnp.where(solved, sol.U, fallback_U), jnp.where(solved, sol.X, _shift(cs.X)),
                     jnp.where(solved, sol.multipliers, _shift(cs.multipliers)), solved)
+
+    def estimate(self, task: Task, check: InputCheck, x_plan, t, cs: ControllerState):
+        """Stage 2b: the thrust gain estimate updated from this tick's one-tick prediction
+        error (`estimation.update_thrust_gain`): the last plan's knot 1 against the new
+        prediction x_plan, where they are comparable (`plan_comparable`)."""
+        cfg = self.config
+        return estimation.update_thrust_gain(
+            task.params, task.terrain, cs.thrust_gain, cs.X[1], cs.X[0], x_plan, cs.sent,
+            cfg.dt, cfg.thrust_gain_rate, cfg.thrust_gain_limits,
+            self.plan_comparable(check, t, cs))
+
+    def plan_comparable(self, check: InputCheck, t, cs: ControllerState):
+        """Does the last plan's knot 1 predict the state at this tick's plan start? On a
+        regular tick (t one `dt` after the last, within a quarter tick) after a solved
+        one, with usable inputs."""
+        regular = jnp.abs(t - cs.t - self.config.dt) <= 0.25 * self.config.dt
+        return check.usable & regular & (cs.age == 0)
+
+    def filter(self, task: Task, check: InputCheck, x_plan, t, cs: ControllerState):
+        """Stage 2c: the predicted state blended with the last plan's knot 1 in flight
+        (`estimation.blend_prediction`) by `state_filter` = (position, attitude,
+        velocity, body rate) weights of the model, where `plan_comparable`."""
+        cfg = self.config
+        if not any(cfg.state_filter):
+            return x_plan
+        p, r, v, w = cfg.state_filter
+        weights = state.tangent(position=p, rotation=r, velocity=v, body_rate=w)
+        return estimation.blend_prediction(task.params, task.terrain, x_plan, cs.X[1],
+                                           weights, self.plan_comparable(check, t, cs))
 
     def status(self, check: InputCheck, plan: Plan, violation, limited):
         """Stage 6: the ControlStatus of the tick (the first reason that applies)."""
@@ -545,21 +627,25 @@ class Controller:
         state_time = t if state_time is None else state_time
         check = self.check_inputs(task, x, t, state_time, cs)
         x_plan, t_plan = self.predict(task, check, t, state_time, cs)
+        gain = self.estimate(task, check, x_plan, t, cs)
+        x_plan = self.filter(task, check, x_plan, t, cs)
         data, limited = self.govern_reference(task, x_plan, t_plan)
+        data = data._replace(thrust_gain=gain)
         sol = self.solve(x_plan, data, cs)
-        plan = self.choose_plan(sol, check.usable, task.params, cs)
+        plan = self.choose_plan(sol, check.usable, task.params, cs, gain)
         violation = jnp.maximum(sol.max_violation - self.config.keep_out_margin, 0.0)
         status = self.status(check, plan, violation, limited)
         new_state = ControllerState(plan.U, plan.X, plan.multipliers,
                                     jnp.where(plan.solved, 0, cs.age + 1),
                                     jnp.asarray(t, x.dtype),
-                                    jnp.stack([plan.U[0], cs.sent[0]]))
+                                    jnp.stack([plan.U[0], cs.sent[0]]), gain)
         params = task.params
         phi = jax.vmap(lambda xk: signed_distance(
             data.task.terrain, dynamics.foot_position(params, state.split(xk)[0]))[0])(plan.X)
         info = ControlInfo(plan.X, plan.U, phi < CONTACT_DISTANCE,
                            jnp.where(plan.solved, sol.cost, jnp.inf), sol.status,
-                           sol.iterations, jnp.where(plan.solved, violation, jnp.inf), status)
+                           sol.iterations, jnp.where(plan.solved, violation, jnp.inf), status,
+                           gain)
         return self.command(params, plan.X, plan.U), new_state, info
 
     def command(self, params: DashParams, X, U) -> Command:

@@ -144,11 +144,17 @@ def phases_around(result: sim.SimResult, scenario: Scenario,
                            min_flight)
 
 
-def evaluate(name: str, result: sim.SimResult, scenario: Scenario) -> dict:
+def evaluate(name: str, result: sim.SimResult, scenario: Scenario,
+             push_times=None) -> dict:
     """`metrics.summarize` of a run of scenario `name`, with the strip passage for
-    traverse and the acceptance checks under "checks": {criterion: {"value",
-    "passed"}}."""
+    traverse, the re-centring error (`metrics.settle_error`: the horizontal error from
+    `RECENTRE_TIME` after the start and after the last push on) and the acceptance checks
+    under "checks": {criterion: {"value", "passed"}}. push_times [s]: the pushes the
+    run's plant gave (default: those of the scenario's plant; infinite entries are the
+    plant's padding)."""
     summary = metrics.summarize(result)
+    summary.update(recentre(result, scenario.plant.push_times if push_times is None
+                            else push_times))
     if name == "traverse":
         summary.update(phases_around(result, scenario))
     summary["checks"] = {k: {"value": v, "passed": ok}
@@ -156,7 +162,21 @@ def evaluate(name: str, result: sim.SimResult, scenario: Scenario) -> dict:
     return summary
 
 
+def recentre(result: sim.SimResult, push_times=()) -> dict:
+    """{"recentre_from_s", "recentre_error_m"}: the horizontal error from the reference
+    (`metrics.settle_error`) from `RECENTRE_TIME` after the start and after the last of
+    push_times [s] (infinite entries ignored) on."""
+    times = np.asarray(push_times, float).reshape(-1)
+    since = max([0.0] + [float(v) for v in times if np.isfinite(v)]) + RECENTRE_TIME
+    return {"recentre_from_s": since,
+            "recentre_error_m": metrics.settle_error(result, since)}
+
+
 HOP_RATE = 1.5  # [hops/s] hopping in place: 15 hops in 10 s (about 0.6 s per hop)
+# hopping in place re-centres: within RECENTRE_RADIUS of the hold position from
+# RECENTRE_TIME after the start and after a push on (the robustness issue's criterion)
+RECENTRE_TIME = 3.0  # [s]
+RECENTRE_RADIUS = 0.1  # [m]
 TRAVERSE_HOPS = 3  # hops before and after the strip
 
 
@@ -170,8 +190,8 @@ def check(name: str, summary: dict) -> dict:
         rate = s["hops_per_s"]
         out.update({f">= {HOP_RATE} hops/s": (rate, rate >= HOP_RATE),
                     "tilt < 20 deg": (tilt, tilt < 20.0),
-                    "drift < 0.2 m": (s["horizontal_drift_m"],
-                                      s["horizontal_drift_m"] < 0.2)})
+                    f"within {RECENTRE_RADIUS} m {RECENTRE_TIME:g} s after a push": (
+                        s["recentre_error_m"], s["recentre_error_m"] < RECENTRE_RADIUS)})
     elif name == "hover":
         e = s["steady_position_error_m"]
         out["steady position error < 2 cm"] = (e, e < 0.02)
@@ -195,5 +215,6 @@ def check(name: str, summary: dict) -> dict:
 
 __all__ = ["Scenario", "SCENARIOS", "hop", "hover", "fly", "traverse", "check", "evaluate",
            "phases_around", "strip_zone", "STRIP_DEPTH", "STRIP_RADIUS", "STRIP_END",
-           "HOP_APEX", "HOP_RATE", "TRAVERSE_HOPS",
+           "HOP_APEX", "HOP_RATE", "TRAVERSE_HOPS", "RECENTRE_TIME", "RECENTRE_RADIUS",
+           "recentre",
            "OBSTACLE_SLOTS", "CRUISE_HEIGHT", "DURATIONS"]

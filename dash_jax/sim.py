@@ -187,7 +187,8 @@ class TickLog(NamedTuple):
     the plant's rotors), vanes [n, 4] (servo positions), mode [n] (foot contact), step
     status [n], body clearance [n] [m] (plant.PlantStep); controller status, solver
     status, iterations, cost, predicted contact [N+1]; keep-out g [n, 2K] of the plant;
-    speed_command [n] [rad/s] (the inner loop's rotor speed command)."""
+    speed_command [n] [rad/s] (the inner loop's rotor speed command); thrust_gain: the
+    controller's thrust gain estimate (`estimation`)."""
 
     X: jnp.ndarray
     thrust: jnp.ndarray
@@ -202,6 +203,7 @@ class TickLog(NamedTuple):
     predicted_contact: jnp.ndarray
     keep_out: jnp.ndarray
     speed_command: jnp.ndarray
+    thrust_gain: jnp.ndarray
 
 
 def measure(x, key, noise):
@@ -302,7 +304,8 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
         # the plant's clearance: its own geometry (parameters), the task's obstacles
         g = jax.vmap(lambda xk: task_lib.keep_out(pl.params, task.obstacles, xk))(X)
         log = TickLog(X, thrust, vanes, mode, sstat, clear, info.status, info.solver_status,
-                      info.iterations, info.cost, info.contact, g, speed)
+                      info.iterations, info.cost, info.contact, g, speed,
+                      info.thrust_gain)
         return Carry(pstate, history, act, cstate, command, key), log
 
     return tick
@@ -342,7 +345,8 @@ def make_host_tick(controller: mpc.Controller, config: SimConfig):
             *rows, strict=True))
         log = TickLog(X, thrust, vanes, mode, sstat, clear, info.status, info.solver_status,
                       info.iterations, info.cost, info.contact,
-                      keep_out(pl.params, task.obstacles, jnp.asarray(X)), speed)
+                      keep_out(pl.params, task.obstacles, jnp.asarray(X)), speed,
+                      info.thrust_gain)
         return Carry(pstate, jnp.asarray(history), act, cstate, command, key), log
 
     return tick
@@ -407,7 +411,9 @@ class SimResult:
     each knot); keep_out [T, 2K] (g <= 0 wanted, plant geometry); obstacles (K, 4)
     active zones [cx, cy, cz, radius, hx, hy, hz]; thrust_min [N]; speed_command [T]
     [rad/s] the rotor speed command sent at each step (None where the source did not
-    record it: a log's input for `sysid` identification of the rotor lag)."""
+    record it: a log's input for `sysid` identification of the rotor lag); thrust_gain
+    [M]: the controller's thrust gain estimate at each tick (`estimation`; None where
+    not recorded)."""
 
     t: np.ndarray
     X: np.ndarray
@@ -431,6 +437,7 @@ class SimResult:
     plant_dt: float
     mpc_dt: float
     speed_command: np.ndarray | None = None
+    thrust_gain: np.ndarray | None = None
 
     def save(self, path_npz: str, summary_path: str | None = None, summary=None):
         np.savez_compressed(path_npz, **{f.name: np.asarray(getattr(self, f.name))
@@ -543,7 +550,7 @@ def result_from_logs(stack: TickLog, task: task_lib.Task, pl: Plant, config: Sim
         keep_out=stack.keep_out.reshape(X.shape[0], -1),
         obstacles=obstacle_zones(task.obstacles),
         thrust_min=float(pl.params.thrust_min), plant_dt=config.plant_dt, mpc_dt=mpc_dt,
-        speed_command=stack.speed_command.reshape(-1))
+        speed_command=stack.speed_command.reshape(-1), thrust_gain=stack.thrust_gain)
 
 
 __all__ = ["SimConfig", "Conditions", "check_conditions", "Actuators", "Carry", "TickLog",

@@ -1,6 +1,7 @@
 """Metrics from traces alone: hops, tilt, effort, passage, summaries."""
 
 import numpy as np
+import pytest
 
 from dash_jax import metrics, quat, state, terrain
 from dash_jax.contact import StepStatus
@@ -113,3 +114,27 @@ def test_crash_is_the_first_of_tilt_body_contact_or_nan():
     r.X, r.body_clearance = X, clearance
     s = metrics.summarize(r)
     assert s["crashed"] and s["crash_reason"] == "non-finite state"
+
+
+def test_recentre_error_counts_only_from_three_seconds_after_the_last_push():
+    """A run pushed 0.3 m off at 1 s that is back within 5 cm from 3.5 s on: its error
+    from 4 s (3 s after the push) is that 5 cm, whatever the excursion before; pushed at
+    2 s instead, the window starts at 5 s. The hop check passes under 0.1 m only."""
+    from dash_jax import scenarios
+    r = _Result(T=2000)  # 10 s
+    t = r.t
+    r.X[:, 0] = np.where((t > 1.0) & (t < 3.5), 0.3, 0.0)
+    r.X[t >= 3.5, 0] = 0.05
+    out = scenarios.recentre(r, [1.0, np.inf])
+    assert out["recentre_from_s"] == 1.0 + scenarios.RECENTRE_TIME
+    assert out["recentre_error_m"] == pytest.approx(0.05)
+    r.X[(t >= 3.5) & (t < 4.5), 0] = 0.3
+    assert scenarios.recentre(r, [2.0])["recentre_error_m"] == pytest.approx(0.05)
+    assert scenarios.recentre(r, [1.0])["recentre_error_m"] == pytest.approx(0.3)
+    assert metrics.settle_error(r, 50.0) == pytest.approx(0.05)  # the last sample
+    s = metrics.summarize(r)
+    s.update(scenarios.recentre(r, [2.0]))
+    name = f"within {scenarios.RECENTRE_RADIUS} m {scenarios.RECENTRE_TIME:g} s after a push"
+    assert scenarios.check("hop", s)[name] == (pytest.approx(0.05), True)
+    s.update(scenarios.recentre(r, [1.0]))
+    assert not scenarios.check("hop", s)[name][1]

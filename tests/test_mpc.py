@@ -7,7 +7,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dash_jax import DashParams, actuation, dynamics, ilqr, mpc, quat, state, terrain
+from dash_jax import (
+    DashParams,
+    actuation,
+    contact,
+    dynamics,
+    estimation,
+    ilqr,
+    mpc,
+    quat,
+    state,
+    terrain,
+)
 from dash_jax import task as task_lib
 from dash_jax.mpc import ControlStatus
 
@@ -136,7 +147,10 @@ def test_validation_errors(params, controller):
     ("max_reference_distance", 0.0), ("max_state_age", -1.0), ("fallback_descent", -1.0),
     ("mu_init", 0.0), ("actuation_latency", -0.001), ("actuation_latency", 0.05),
     ("cold_starts", (-1.0,)), ("cold_starts", [1.0]), ("cold_starts", (float("nan"),)),
-    ("cold_start_margin", -0.1), ("cold_start_margin", float("inf"))])
+    ("cold_start_margin", -0.1), ("cold_start_margin", float("inf")),
+    ("thrust_gain_rate", -0.1), ("thrust_gain_rate", 1.5), ("thrust_gain_limits", (1.1, 1.2)),
+    ("thrust_gain_limits", (0.9,)), ("thrust_gain_limits", (0.0, 1.2)),
+    ("return_time", -1.0), ("return_speed", float("nan"))])
 def test_config_rejects_every_bad_field(field, value):
     with pytest.raises(ValueError, match=field):
         mpc.MPCConfig(**{field: value})
@@ -148,6 +162,31 @@ def _assert_safe(params, command):
     for leaf in jax.tree_util.tree_leaves(command):
         assert np.all(np.isfinite(np.asarray(leaf)))
     assert np.all(u >= np.asarray(lower) - 1e-9) and np.all(u <= np.asarray(upper) + 1e-9)
+
+
+def test_controller_estimates_the_thrust_gain_in_flight(params):
+    """A robot whose rotors give 10 % more thrust than the model, one tick in flight
+    after `init`: the estimate stage moves the gain up by the update's fraction (rate
+    0.1 of the 10 %, times s.s / (s.s + floor) ~ 0.96); not on an irregular tick, not
+    with the estimate off (the default); and the plan's model integrates the scaled
+    command."""
+    ctrl = mpc.Controller(mpc.MPCConfig(thrust_gain_rate=0.1))
+    task = _hover_task(params)
+    dt = ctrl.config.dt
+    x0 = state.make_state((0.0, 0.0, 1.5))
+    cs = ctrl.init(task, x0, 0.0)
+    x1, _ = contact.actuated_step(params, x0, estimation.scaled_control(cs.U[0], 1.1), dt,
+                                  task.terrain, ctrl.config.contact)
+    check = ctrl.check_inputs(task, x1, dt, dt, cs)
+    gain = float(ctrl.estimate(task, check, x1, dt, cs))
+    assert gain == pytest.approx(1.0 + 0.1 * 0.1 * 0.96, abs=0.002)
+    assert float(ctrl.estimate(task, check, x1, 2 * dt, cs)) == 1.0
+    off = mpc.Controller(mpc.MPCConfig())
+    assert off.config.thrust_gain_rate == 0.0
+    assert float(off.estimate(task, check, x1, dt, cs)) == 1.0
+    data = ctrl.problem_data(task, 0.0)._replace(thrust_gain=jnp.asarray(1.1))
+    np.testing.assert_allclose(np.asarray(ctrl.problem.dynamics(x0, cs.U[0], 0, data)),
+                               np.asarray(x1), atol=1e-12)
 
 
 def test_hover_tick_is_ok_and_holds_weight(params, controller, step):
@@ -228,6 +267,23 @@ def test_unreachable_reference_is_limited(params, controller, step):
     moved = np.asarray(state.position(info.X[-1]) - state.position(x))
     assert moved @ np.array([80.0, -40.0, 28.5]) > 0
     assert np.linalg.norm(moved) < controller.config.max_reference_distance
+
+
+@pytest.mark.parametrize("offset, expected", [((0.2, 0.0), (-0.2, 0.0)),
+                                              ((0.0, -0.6), (0.0, 0.3))])
+def test_return_reference_heads_back_to_the_hold(params, offset, expected):
+    """return_time 1 s: the reference velocity points from the robot to the hold point at
+    error / return_time, at most return_speed (0.3 m/s), at every knot; off (0) it is
+    the path's own (zero for a hold)."""
+    task = _hover_task(params)
+    x = state.make_state((offset[0], offset[1], 1.5))
+    on = mpc.Controller(mpc.MPCConfig(return_time=1.0, return_speed=0.3))
+    data, _ = on.govern_reference(task, x, 0.0)
+    v = np.asarray(state.velocity(data.X_ref))
+    np.testing.assert_allclose(v[:, :2], np.tile(expected, (v.shape[0], 1)), atol=1e-12)
+    np.testing.assert_allclose(v[:, 2], 0.0)
+    off, _ = mpc.Controller(mpc.MPCConfig()).govern_reference(task, x, 0.0)
+    np.testing.assert_allclose(np.asarray(state.velocity(off.X_ref)), 0.0)
 
 
 def test_obstacle_on_the_robot_is_reported(params, controller, step):

@@ -253,11 +253,11 @@ def test_a_tipped_over_run_fails_its_checks(params, loop):
     tipped = state.replace(jnp.asarray(sc.x0), quaternion=quat.from_axis_angle(
         jnp.array([1.0, 0.0, 0.0]), np.radians(70.0)))
     res = _short_run(params, loop, config.conditions(), 0.6, np.asarray(tipped), "hop")
-    s = metrics.summarize(res)
+    s = scenarios.evaluate("hop", res, sc)
     assert s["crashed"] and s["crash_reason"] in ("tilt", "body contact")
-    checks = scenarios.check("hop", s)
-    assert not checks["no crash"][1]
-    assert not all(ok for _, ok in checks.values())
+    checks = s["checks"]
+    assert not checks["no crash"]["passed"]
+    assert not all(c["passed"] for c in checks.values())
 
 
 def test_traverse_hops_flies_over_and_hops_again(params, loop):
