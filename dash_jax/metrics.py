@@ -83,6 +83,36 @@ def passage(X, mode, plant_dt: float, ground, min_flight: float = MIN_FLIGHT):
             "contacts_over_obstacle": int(np.sum(over & (mode > 0)))}
 
 
+def speed_windows(result, ground, margin: float, window: float = 2.0, every: float = 0.5,
+                  start: float = 2.0) -> dict:
+    """Speed tracking away from the first box of `ground`: over windows `window` [s] long
+    starting every `every` [s] from `start` [s] (the run starts at rest) in which the
+    body stays more than `margin` [m] (along each horizontal axis) outside the box's
+    footprint, the mean forward speed (the horizontal velocity along the reference
+    velocity's direction) against the mean commanded speed. Returns
+    {"speed_window_error_mps": the largest |difference| (0 with no window),
+    "speed_windows": their number}."""
+    t = np.asarray(result.t)
+    v = state.velocity(np.asarray(result.X))[:, :2]
+    ref = np.asarray(result.reference_velocity)[:, :2]
+    command = np.linalg.norm(ref, axis=1)
+    direction = ref / np.maximum(command, 1e-9)[:, None]
+    forward = np.sum(v * direction, axis=1)
+    box_c = np.asarray(ground.box_center)[0, :2]
+    box_h = np.asarray(ground.box_half_size)[0, :2]
+    horizontal = state.position(np.asarray(result.X))[:, :2]
+    near = np.all(np.abs(horizontal - box_c) < box_h + margin, axis=1)
+    worst, count = 0.0, 0
+    for t0 in np.arange(start, t[-1] - window + 1e-9, every):
+        inside = (t >= t0) & (t < t0 + window)
+        if not inside.any() or near[inside].any():
+            continue
+        error = abs(float(np.mean(forward[inside]) - np.mean(command[inside])))
+        worst = max(worst, error if np.isfinite(error) else float("inf"))
+        count += 1
+    return {"speed_window_error_mps": worst, "speed_windows": count}
+
+
 def crash(X, body_clearance, plant_dt: float) -> dict:
     """The first crash of a plant trace X [T, 15] with body_clearance [T] [m]: the state
     is non-finite, the tilt exceeds `CRASH_TILT`, or a collision point of the body other
@@ -175,4 +205,4 @@ def _finite_or_none(value):
 
 __all__ = ["MIN_FLIGHT", "CRASH_TILT", "CRASH_REASONS", "crash", "contact_phases", "tilt",
            "injected_effort", "cumulative_effort", "passage", "status_counts", "summarize",
-           "settle_error"]
+           "settle_error", "speed_windows"]

@@ -303,11 +303,13 @@ def evaluate(name: str, trial: Trial, sc, result: sim.SimResult) -> dict:
     return {"seed": trial.seed, "success": not failed, "crashed": summary["crashed"],
             "crash_reason": summary["crash_reason"], "failed_checks": failed,
             "factors": trial.factors,
-            "metrics": {k: summary[k] for k in (
+            "metrics": {**{k: summary[k] for k in (
                 "hops_per_s", "max_tilt_deg", "horizontal_drift_m", "recentre_error_m",
                 "steady_position_error_m", "steady_velocity_rms_mps",
                 "keep_out_violation_m", "min_body_clearance_m", "injected_effort_Ns",
-                "crash_time_s")}}
+                "crash_time_s")},
+                # traverse only
+                "speed_window_error_mps": summary.get("speed_window_error_mps")}}
 
 
 def run(name: str, trials: int, seed: int = 0, duration: float | None = None,

@@ -166,7 +166,19 @@ class MPCConfig:
     return_time [s], return_speed [m/s]: the horizontal reference velocity gains the
     robot's offset from the reference's first knot over return_time, at most
     return_speed (0: off), so the plan that heads back to a hold point at that speed
-    pays no velocity cost (`govern_reference`).
+    pays no velocity cost (`govern_reference`). Off by default: hopping in place, 24
+    seeds, the robot was back within 0.1 m 3 s after the push in 5, 5 and 4 trials of
+    24 with return_time off, 1 s and 2 s (successes / crashes 3 / 4, 5 / 5, 4 / 5;
+    `benchmarks/results/montecarlo_lcp_return_time{0.0,1.0,2.0}_cpu.json`);
+    state_filter: (position, attitude, velocity, body rate) weights of the last plan's
+    prediction against the measurement-based one in flight (`filter`; 0: the
+    measurement alone). Off by default: velocity and body rate at 0.5, 24 seeds,
+    successes / crashes hop 9 / 5 against 3 / 4 off on seeds 0 to 23 but 5 / 5 against
+    6 / 2 on seeds 24 to 47, traverse 9 / 10 against 10 / 10, fly 14 / 0 against 12 / 0
+    (`benchmarks/results/montecarlo_lcp_state_filter_v05{,_from24}_cpu.json` against
+    `montecarlo_lcp_return_time0.0_cpu.json`, `montecarlo_lcp_hop_from24_cpu.json`,
+    `montecarlo_lcp_cold1_margin50_cpu.json`): more hops that re-centre, as many
+    crashes or more, nothing 48 seeds can tell apart.
     """
 
     horizon: int = 20

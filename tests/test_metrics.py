@@ -138,3 +138,24 @@ def test_recentre_error_counts_only_from_three_seconds_after_the_last_push():
     assert scenarios.check("hop", s)[name] == (pytest.approx(0.05), True)
     s.update(scenarios.recentre(r, [1.0]))
     assert not scenarios.check("hop", s)[name][1]
+
+
+def test_speed_windows_skip_the_strip_and_measure_forward_speed():
+    """Commanded 0.3 m/s along +x; the robot does 0.3 m/s except 0.6 m/s while within
+    0.5 m of a strip at x = 1.5: every window away from the strip sees no error; a 0.5
+    m/s stretch away from it is caught (its 2 s window means 0.4 m/s); lateral speed is
+    not forward speed."""
+    r = _Result(T=2400)  # 12 s
+    t = r.t
+    r.reference_velocity[:, 0] = 0.3
+    vx = np.where(np.abs(0.3 * t - 1.5) < 0.69, 0.6, 0.3)  # inside footprint + margin
+    r.X[:, state.VELOCITY.start] = vx
+    r.X[:, 0] = 0.3 * t
+    r.X[:, state.VELOCITY.start + 1] = 0.2  # sideways: not counted
+    strip = terrain.with_boxes([((1.5, 0.0, 0.05), (0.2, 0.5, 0.05))])
+    out = metrics.speed_windows(r, strip, margin=0.5)
+    assert out["speed_windows"] > 5
+    assert out["speed_window_error_mps"] == pytest.approx(0.0, abs=1e-12)
+    r.X[(t > 9.0) & (t < 10.0), state.VELOCITY.start] = 0.5
+    out = metrics.speed_windows(r, strip, margin=0.5)
+    assert out["speed_window_error_mps"] == pytest.approx(0.1, abs=0.005)

@@ -267,10 +267,10 @@ def test_traverse_hops_flies_over_and_hops_again(params, loop):
     sc = scenarios.traverse(params, duration=11.0)
     res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration, config,
                        tick_fn=tick)
-    s = metrics.summarize(res)
-    s.update(scenarios.phases_around(res, sc))
-    checks = scenarios.check("traverse", s)
-    assert all(ok for _, ok in checks.values()), checks
+    s = scenarios.evaluate("traverse", res, sc)
+    checks = s["checks"]
+    assert all(c["passed"] for c in checks.values()), checks
+    assert s["speed_windows"] >= 2
     assert s["max_tilt_deg"] < 20.0
 
 
