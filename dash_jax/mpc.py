@@ -157,8 +157,9 @@ class MPCConfig:
     Off by default: the estimate is right (a fly run with a 10 % heavier robot settles at
     0.909 = 1 / 1.1 within 2 s, `tests/test_estimation.py` checks convergence), but the
     Monte Carlo harness (24 seeds, default distributions) did not get better with it:
-    rate 0.1 hop 5 / 8, traverse 9 / 12, fly 12 / 0 (successes / crashes) against 4 / 4,
-    10 / 10, 12 / 0 off; rate 0.03 traverse 7 / 10
+    rate 0.1 hop 5 / 8, traverse 9 / 12, fly 12 / 0 (successes / crashes) against 3 / 4
+    (`montecarlo_lcp_return_time0.0_cpu.json`, hop's re-centring check), 10 / 10, 12 / 0
+    off; rate 0.03 traverse 7 / 10
     (`benchmarks/results/montecarlo_lcp_thrust_gain_rate{0.1,0.03}_cpu.json`). The
     feedback already absorbs a steady thrust error (fly with the 10 % heavier robot:
     velocity RMS 0.015 m/s with and without it); it is there for a robot whose thrust
@@ -595,6 +596,8 @@ class Controller:
         error (`estimation.update_thrust_gain`): the last plan's knot 1 against the new
         prediction x_plan, where they are comparable (`plan_comparable`)."""
         cfg = self.config
+        if cfg.thrust_gain_rate == 0:
+            return cs.thrust_gain  # off: none of the estimate in the compiled tick
         return estimation.update_thrust_gain(
             task.params, task.terrain, cs.thrust_gain, cs.X[1], cs.X[0], x_plan, cs.sent,
             cfg.dt, cfg.thrust_gain_rate, cfg.thrust_gain_limits,
