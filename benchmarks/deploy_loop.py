@@ -97,8 +97,9 @@ def main(argv=None):
     path = os.path.join(run.sitl_folder, "sitl_result.npz")
     if os.path.exists(path):
         result = sim.SimResult.load(path)
-        summary = metrics.summarize(result.window(result.t <= duration))
-        summary.update(scenarios.recentre(result.window(result.t <= duration)))
+        run_part = result.window(result.t <= duration)
+        summary = metrics.summarize(run_part)
+        summary.update(scenarios.recentre(run_part))
         out["plant_summary"] = {k: summary[k] for k in (
             "crashed", "hops", "hops_per_s", "max_tilt_deg", "horizontal_drift_m",
             "recentre_error_m")}

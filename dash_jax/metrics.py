@@ -63,6 +63,15 @@ def cumulative_effort(thrust, thrust_min: float, plant_dt: float):
     return np.cumsum(np.abs(np.asarray(thrust) - thrust_min)) * plant_dt
 
 
+def over_box(X, ground, margin: float = 0.0):
+    """[T] bool: is the base of X [T, 15] over the footprint of the first box of `ground`
+    grown by `margin` [m] along each horizontal axis?"""
+    box_c = np.asarray(ground.box_center)[0, :2]
+    box_h = np.asarray(ground.box_half_size)[0, :2]
+    horizontal = state.position(np.asarray(X))[:, :2]
+    return np.all(np.abs(horizontal - box_c) < box_h + margin, axis=1)
+
+
 def passage(X, mode, plant_dt: float, ground, min_flight: float = MIN_FLIGHT):
     """Obstacle metrics of a plant trace X [T, 15], mode [T] over the first box of
     `ground` (a `terrain.Terrain`): touchdowns before the base first comes over the box
@@ -70,10 +79,7 @@ def passage(X, mode, plant_dt: float, ground, min_flight: float = MIN_FLIGHT):
     steps in contact while above it. A run that never gets over the box has no hops
     after it."""
     touchdowns = contact_phases(mode, plant_dt, min_flight)
-    box_c = np.asarray(ground.box_center)[0]
-    box_h = np.asarray(ground.box_half_size)[0]
-    horizontal = state.position(np.asarray(X))[:, :2]
-    over = np.all(np.abs(horizontal - box_c[:2]) < box_h[:2], axis=1)
+    over = over_box(X, ground)
     idx = np.flatnonzero(over)
     first, last = (idx[0], idx[-1]) if idx.size else (X.shape[0], X.shape[0])
     mode = np.asarray(mode)
@@ -98,10 +104,7 @@ def speed_windows(result, ground, margin: float, window: float = 2.0, every: flo
     command = np.linalg.norm(ref, axis=1)
     direction = ref / np.maximum(command, 1e-9)[:, None]
     forward = np.sum(v * direction, axis=1)
-    box_c = np.asarray(ground.box_center)[0, :2]
-    box_h = np.asarray(ground.box_half_size)[0, :2]
-    horizontal = state.position(np.asarray(result.X))[:, :2]
-    near = np.all(np.abs(horizontal - box_c) < box_h + margin, axis=1)
+    near = over_box(result.X, ground, margin)
     worst, count = 0.0, 0
     for t0 in np.arange(start, t[-1] - window + 1e-9, every):
         inside = (t >= t0) & (t < t0 + window)
@@ -205,4 +208,4 @@ def _finite_or_none(value):
 
 __all__ = ["MIN_FLIGHT", "CRASH_TILT", "CRASH_REASONS", "crash", "contact_phases", "tilt",
            "injected_effort", "cumulative_effort", "passage", "status_counts", "summarize",
-           "settle_error", "speed_windows"]
+           "settle_error", "speed_windows", "over_box"]

@@ -158,7 +158,7 @@ def evaluate(name: str, result: sim.SimResult, scenario: Scenario,
     if name == "traverse":
         summary.update(phases_around(result, scenario))
         summary.update(metrics.speed_windows(result, scenario.task.terrain,
-                                             SPEED_MARGIN))
+                                             SPEED_MARGIN, SPEED_WINDOW))
     summary["checks"] = {k: {"value": v, "passed": ok}
                          for k, (v, ok) in check(name, summary).items()}
     return summary
@@ -180,10 +180,11 @@ HOP_RATE = 1.5  # [hops/s] hopping in place: 15 hops in 10 s (about 0.6 s per ho
 RECENTRE_TIME = 3.0  # [s]
 RECENTRE_RADIUS = 0.1  # [m]
 TRAVERSE_HOPS = 3  # hops before and after the strip
-# traverse holds its speed away from the strip: the mean forward speed over every 2 s
-# window with the body more than SPEED_MARGIN outside the strip's footprint (its
+# traverse holds its speed away from the strip: the mean forward speed over every
+# SPEED_WINDOW with the body more than SPEED_MARGIN outside the strip's footprint (its
 # keep-out reaches 0.36 m beyond it) within SPEED_TOLERANCE of the command
 SPEED_MARGIN = 0.5  # [m]
+SPEED_WINDOW = 2.0  # [s]
 SPEED_TOLERANCE = 0.1  # [m/s]
 
 
@@ -215,7 +216,7 @@ def check(name: str, summary: dict) -> dict:
                                                         s["hops_before"] >= TRAVERSE_HOPS),
                     f">= {TRAVERSE_HOPS} hops after": (s["hops_after"],
                                                        s["hops_after"] >= TRAVERSE_HOPS),
-                    f"speed within {SPEED_TOLERANCE} m/s over 2 s windows": (
+                    f"speed within {SPEED_TOLERANCE} m/s over {SPEED_WINDOW:g} s windows": (
                         s["speed_window_error_mps"],
                         s["speed_window_error_mps"] <= SPEED_TOLERANCE)})
     else:
@@ -226,5 +227,5 @@ def check(name: str, summary: dict) -> dict:
 __all__ = ["Scenario", "SCENARIOS", "hop", "hover", "fly", "traverse", "check", "evaluate",
            "phases_around", "strip_zone", "STRIP_DEPTH", "STRIP_RADIUS", "STRIP_END",
            "HOP_APEX", "HOP_RATE", "TRAVERSE_HOPS", "RECENTRE_TIME", "RECENTRE_RADIUS",
-           "recentre", "SPEED_MARGIN", "SPEED_TOLERANCE",
+           "recentre", "SPEED_MARGIN", "SPEED_TOLERANCE", "SPEED_WINDOW",
            "OBSTACLE_SLOTS", "CRUISE_HEIGHT", "DURATIONS"]
