@@ -8,8 +8,10 @@ Algorithm (one jittable function, vmappable over x0, the problem `data` and U):
 * Linearisation of all knots at once: `vmap` of one `jax.vjp` of the dynamics per knot,
   its pullback vmapped over the tangent rows (reverse mode, so dynamics with a
   `custom_vjp` such as the LCP work); its values are the defects' f(X_k, U_k), so no
-  step is evaluated twice. Costs by autodiff (gradient and exact Hessian; the
-  dynamics' second derivatives are dropped: Gauss-Newton / iLQR).
+  step is evaluated twice. Costs by autodiff: exact gradients; Hessians exact for a
+  general cost and Gauss-Newton for residual costs and the constraints' penalty (one
+  forward-mode Jacobian of both); the dynamics' second derivatives are dropped
+  (Gauss-Newton / iLQR).
 * Riccati backward pass with Levenberg-Marquardt regularisation mu on Quu, raised when
   a Quu is not positive definite and lowered after successful steps.
 * Control bounds by a projected-Newton box QP at each knot (Tassa et al. 2014, as
@@ -287,7 +289,18 @@ def _augmented_running(problem: Problem, x, u, k, data, lam, penalty):
 
 def cost_terms(problem: Problem, X, U, data, lam, penalty):
     """Derivatives of the augmented cost at every knot in the tangent space (the
-    quadratic model of the backward pass), for multipliers lam [N, nc] and penalty."""
+    quadratic model of the backward pass), for multipliers lam [N, nc] and penalty.
+
+    With residuals (the fast path) the Hessians are Gauss-Newton, for the residuals
+    (J_r^T J_r) and for the penalty of the constraints alike (penalty J_g^T J_g over
+    the rows with lam + penalty g > 0), from one `jax.jacfwd` of both together: the
+    constraints' own curvature is dropped, as Crocoddyl's Gauss-Newton solvers drop
+    it. The gradients are exact. Without residuals, exact autodiff Hessians of the
+    whole augmented cost. On the MPC's problem the Gauss-Newton penalty cost the same
+    closed loop as the exact Hessian: traverse, Monte Carlo, 24 seeds, default
+    distributions, 3 successes and 8 crashes against 1 and 10 (benchmarks/results/
+    montecarlo_lcp_gauss_newton_keep_out_cpu.json against montecarlo_lcp_speed_check_cpu
+    .json); hop and fly have no active keep-out, so their plans are unchanged."""
     ks = jnp.arange(problem.horizon)
 
     def second_order(f, z):
@@ -300,16 +313,25 @@ def cost_terms(problem: Problem, X, U, data, lam, penalty):
         if problem.running_residual is None:
             return second_order(lambda dx, du: _augmented_running(
                 problem, problem.retract(x, dx), u + du, k, data, lam_k, penalty), z)
-        # fast path: residual Jacobian and Gauss-Newton Hessian, plus the penalty's terms
-        r = problem.running_residual(x, u, k, data)
-        Jx, Ju = jax.jacfwd(lambda dx, du: problem.running_residual(
-            problem.retract(x, dx), u + du, k, data), argnums=(0, 1))(*z)
-        terms = (Jx.T @ r, Ju.T @ r, Jx.T @ Jx, Ju.T @ Ju, Ju.T @ Jx)
-        if problem.constraints is None:
-            return terms
-        extra = second_order(lambda dx, du: _penalty(
-            problem, problem.retract(x, dx), u + du, k, data, lam_k, penalty), z)
-        return tuple(a + b for a, b in zip(terms, extra, strict=True))
+        # fast path: one forward-mode Jacobian of the residual and the constraints
+        # together; Gauss-Newton Hessians for both (`cost_terms` docstring)
+        def residual_and_constraints(dx, du):
+            xx, uu = problem.retract(x, dx), u + du
+            g = (jnp.zeros(0, x.dtype) if problem.constraints is None
+                 else problem.constraints(xx, uu, k, data))
+            return jnp.concatenate([problem.running_residual(xx, uu, k, data), g])
+
+        values = residual_and_constraints(*z)
+        Jx, Ju = jax.jacfwd(residual_and_constraints, argnums=(0, 1))(*z)
+        nr = values.shape[0] - _num_constraints(problem, x, u, data)
+        # penalty (1 / 2 penalty) |max(0, lam + penalty g)|^2: gradient s^T J_g with
+        # s = max(0, lam + penalty g); Gauss-Newton Hessian penalty J_g^T diag(s > 0) J_g
+        s = jnp.maximum(0.0, lam_k + penalty * values[nr:])
+        weight = jnp.concatenate([values[:nr], s])  # gradient: J^T [r; s]
+        scale = jnp.concatenate([jnp.ones(nr, x.dtype),
+                                 jnp.where(s > 0, penalty, 0.0)])  # Hessian: J^T W J
+        WJx, WJu = scale[:, None] * Jx, scale[:, None] * Ju
+        return (Jx.T @ weight, Ju.T @ weight, Jx.T @ WJx, Ju.T @ WJu, Ju.T @ WJx)
 
     lx, lu, lxx, luu, lux = jax.vmap(running)(X[:-1], U, ks, lam)
     dx0 = jnp.zeros(problem.tangent_size, X.dtype)

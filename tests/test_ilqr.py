@@ -185,6 +185,77 @@ def test_augmented_lagrangian_keeps_obstacle_distance():
     assert float(jnp.linalg.norm(sol.X[-1, :2] - scene.goal[:2])) < 0.05
 
 
+def point_mass_residual_problem(horizon, radius=0.5, dt=0.1, linear=False):
+    """`point_mass_problem` with its costs as residuals (the fast path of
+    `ilqr.cost_terms`); linear: the half-plane g = radius - (p_x - centre_x) instead."""
+    base = point_mass_problem(horizon, radius, dt)
+
+    def constraints(x, u, k, d):
+        if linear:
+            return jnp.array([radius - (x[0] - d.centre[0])])
+        return base.constraints(x, u, k, d)
+
+    return dataclasses.replace(
+        base, running_cost=None, terminal_cost=None, constraints=constraints,
+        running_residual=lambda x, u, k, d: jnp.concatenate(
+            [jnp.sqrt(0.2) * u, jnp.sqrt(0.2) * (x - d.goal)]),
+        terminal_residual=lambda x, d: jnp.sqrt(200.0) * (x - d.goal))
+
+
+@pytest.mark.parametrize("linear", [False, True], ids=["disc", "half_plane"])
+def test_residual_cost_terms_are_exact_gradients_and_gauss_newton_hessians(linear):
+    """Gradients of the augmented cost equal jax.grad of it; the Hessians equal
+    J_r^T J_r + penalty J_g^T J_g over the rows with lam + penalty g > 0 (computed here
+    from jax.jacobian of the residual and the constraint), which for a linear constraint
+    is jax.hessian of the augmented cost; inactive rows add nothing."""
+    horizon, penalty = 4, 7.0
+    scene = Scene(jnp.array([1.0, 0.05]), jnp.array([2.0, 0.0, 0.0, 0.0]), jnp.asarray(0.0))
+    problem = point_mass_residual_problem(horizon, linear=linear)
+    X = jnp.array([[0.6, 0.0, 1.0, 0.0], [0.8, 0.1, 1.0, 0.2], [1.0, 0.3, 0.5, 0.1],
+                   [1.6, 0.0, 0.3, 0.0], [2.0, 0.0, 0.0, 0.0]])
+    U = jnp.array([[0.3, -0.2], [0.1, 0.4], [-0.5, 0.2], [0.0, 0.1]])
+    lam = jnp.array([[0.5], [0.0], [0.0], [0.5]])  # knot 3: lam > 0, lam + penalty g < 0
+    terms = ilqr.cost_terms(problem, X, U, scene, lam, penalty)
+    active = []
+    for k in range(horizon):
+        def aug(x, u, k=k):
+            return ilqr._augmented_running(problem, x, u, k, scene, lam[k], penalty)
+
+        gx, gu = jax.grad(aug, argnums=(0, 1))(X[k], U[k])
+        np.testing.assert_allclose(terms[0][k], gx, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(terms[1][k], gu, rtol=1e-12, atol=1e-12)
+        Jr = jax.jacobian(lambda z: problem.running_residual(z[:4], z[4:], k, scene))(
+            jnp.concatenate([X[k], U[k]]))
+        Jg = jax.jacobian(lambda z: problem.constraints(z[:4], z[4:], k, scene))(
+            jnp.concatenate([X[k], U[k]]))
+        on = float(lam[k, 0] + penalty * problem.constraints(X[k], U[k], k, scene)[0]) > 0
+        active.append(on)
+        H = Jr.T @ Jr + (penalty * Jg.T @ Jg if on else 0.0)
+        np.testing.assert_allclose(terms[2][k], H[:4, :4], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(terms[3][k], H[4:, 4:], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(terms[4][k], H[4:, :4], rtol=1e-12, atol=1e-12)
+        if linear:
+            exact = jax.hessian(lambda z: aug(z[:4], z[4:]))(jnp.concatenate([X[k], U[k]]))
+            np.testing.assert_allclose(H, exact, rtol=1e-12, atol=1e-12)
+    assert any(active) and not all(active), active  # both kinds of row were met
+
+
+def test_augmented_lagrangian_keeps_obstacle_distance_on_the_residual_path():
+    """The obstacle scene of the test above, solved through residuals (Gauss-Newton
+    penalty Hessians): the same distance is kept and the goal reached."""
+    radius = 0.5
+    scene = Scene(jnp.array([1.0, 0.05]), jnp.array([2.0, 0.0, 0.0, 0.0]), jnp.asarray(0.0))
+    problem = point_mass_residual_problem(30, radius)
+    cfg = ilqr.ILQRConfig(max_iterations=100, tolerance=1e-10, al_iterations=6,
+                          al_penalty=10.0, al_penalty_factor=5.0)
+    sol = jax.jit(lambda x0, U, d: ilqr.solve(problem, x0, U, d, cfg))(
+        jnp.zeros(4), jnp.zeros((30, 2)).at[:, 1].set(0.01), scene)
+    dist = jnp.linalg.norm(sol.X[:-1, :2] - scene.centre, axis=1)
+    assert float(jnp.min(dist)) >= radius - 1e-4, float(jnp.min(dist))
+    assert float(sol.max_violation) <= 1e-4
+    assert float(jnp.linalg.norm(sol.X[-1, :2] - scene.goal[:2])) < 0.05
+
+
 def test_vmap_equals_separate_solves():
     problem, _ = pendulum_problem(horizon=20)
     cfg = ilqr.ILQRConfig(max_iterations=30, tolerance=1e-10)
