@@ -264,6 +264,28 @@ class ProblemData(NamedTuple):
     thrust_gain: jnp.ndarray = 1.0
 
 
+@jax.custom_jvp
+def energy(params: DashParams, q, v):
+    """`dynamics.mechanical_energy` [J] whose tangent is its gradient, taken once in
+    reverse mode, dotted with the tangent: the cost's residual Jacobian is forward mode
+    (`ilqr.cost_terms`, one tangent per state and control direction, 19), and through the
+    plain function the energy's derivative was evaluated once per direction (0.45 of
+    the 0.6 ms that the cost terms of 20 knots took on this CPU). Values and
+    derivatives of any order equal those of `dynamics.mechanical_energy`
+    (tests/test_mpc.py)."""
+    return dynamics.mechanical_energy(params, q, v)
+
+
+@energy.defjvp
+def _energy_jvp(primals, tangents):
+    value, pullback = jax.vjp(dynamics.mechanical_energy, *primals)
+    grads = jax.tree_util.tree_leaves(pullback(jnp.ones_like(value)))
+    dots = [jnp.sum(g * t) for g, t in zip(grads, jax.tree_util.tree_leaves(tangents),
+                                           strict=True)
+            if t.dtype != jax.dtypes.float0]
+    return value, sum(dots, jnp.zeros_like(value))
+
+
 @functools.lru_cache(maxsize=16)
 def make_problem(config: MPCConfig) -> ilqr.Problem:
     """The iLQR `Problem` of the MPC (static in config; everything else in `ProblemData`).
@@ -274,7 +296,7 @@ def make_problem(config: MPCConfig) -> ilqr.Problem:
         params = data.task.params
         dx = state.difference(x, data.X_ref[k])
         q, v = state.split(x)
-        e = dynamics.mechanical_energy(params, q, v) - data.task.reference.energy
+        e = energy(params, q, v) - data.task.reference.energy
         return jnp.concatenate([jnp.sqrt(2.0 * w.state) * dx,
                                 jnp.sqrt(2.0 * w.energy)[None] * e[None]])
 

@@ -286,6 +286,32 @@ def test_return_reference_heads_back_to_the_hold(params, offset, expected):
     np.testing.assert_allclose(np.asarray(state.velocity(off.X_ref)), 0.0)
 
 
+def test_energy_matches_mechanical_energy_in_value_and_derivatives(params):
+    """`mpc.energy` (tangent from a reverse-mode gradient) against
+    `dynamics.mechanical_energy`: value, forward- and reverse-mode Jacobians in the state,
+    the gradient in the parameters and the Hessian, at a tilted, moving, compressed
+    state, in float64."""
+    x = state.make_state((0.1, -0.2, 1.1), velocity=(0.4, -0.3, 0.8))
+    x = x.at[3:7].set(jnp.array([0.96, 0.1, -0.2, 0.15]) / jnp.linalg.norm(
+        jnp.array([0.96, 0.1, -0.2, 0.15])))
+    x = x.at[7].set(x[7] - 0.03).at[11:14].set(jnp.array([0.5, -1.0, 0.3])).at[14].set(-0.7)
+
+    def plain(x, p=params):
+        return dynamics.mechanical_energy(p, *state.split(x))
+
+    def ours(x, p=params):
+        return mpc.energy(p, *state.split(x))
+
+    np.testing.assert_allclose(ours(x), plain(x), rtol=1e-15)
+    for diff in (jax.jacfwd, jax.jacrev, jax.hessian):
+        np.testing.assert_allclose(diff(ours)(x), diff(plain)(x), rtol=1e-11, atol=1e-11)
+    g_ours = jax.grad(ours, argnums=1)(x, params)
+    g_plain = jax.grad(plain, argnums=1)(x, params)
+    for a, b in zip(jax.tree_util.tree_leaves(g_ours), jax.tree_util.tree_leaves(g_plain),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
+
+
 def test_obstacle_on_the_robot_is_reported(params, controller, step):
     task = _hover_task(params, spheres=[((0.0, 0.0, 1.5), 0.5)])
     x = state.make_state((0.0, 0.0, 1.5))
