@@ -17,9 +17,12 @@ the measured state, as `Controller.solve` and `ilqr.solve_box` do), times:
 - linearize: the step values and their vmapped Jacobians (one vjp through the LCP's
   custom_vjp per knot, its pullback vmapped over the tangent rows);
 - cost_terms: the cost derivatives (`ilqr.cost_terms`);
+- linearize_cost_terms_backward: both, then the backward pass (Riccati recursion and
+  box QPs) at the solver's initial regularisation: less the two above, what the
+  backward pass costs;
 - tick: a whole `Controller.step`.
 
-The backward pass (Riccati and box QP) is what an iteration costs beyond these. The JSON
+The JSON
 also records, per step length, the knots of the trial whose foot is in contact.
 Writes benchmarks/results/mpc_profile_<backend>.json.
 """
@@ -96,6 +99,13 @@ def run(args):
     def merit(Xs, Us):
         return jax.vmap(lambda X, U: ilqr.total_cost(prob, X, U, data, lam, penalty))(Xs, Us)
 
+    def backward(X, U, k_prev):  # the Riccati pass with box QPs, from its inputs
+        _, A, B = ilqr.linearize(prob)(X, U, data)
+        terms = ilqr.cost_terms(prob, X, U, data, lam, penalty)
+        bw = ilqr._backward(A, B, terms, gaps, U, lower, upper, cfg.mu_init, k_prev,
+                            cfg.ilqr_config().box_iterations, True)
+        return bw.K, bw.k
+
     X_try, U_try = jax.jit(trials)(X0, U0, first.K, first.k)
     parts = {
         "rollout": (rollout, U0),
@@ -103,6 +113,7 @@ def run(args):
         "line_search_merit": (merit, X_try, U_try),
         "linearize": (lambda X, U: ilqr.linearize(prob)(X, U, data), X0, U0),
         "cost_terms": (lambda X, U: ilqr.cost_terms(prob, X, U, data, lam, penalty), X0, U0),
+        "linearize_cost_terms_backward": (backward, X0, U0, first.k),
         "tick": (ctrl.step, task, x0, t0, cs),
     }
     results = {"iterations_per_tick": cfg.iterations, "horizon": cfg.horizon,

@@ -170,21 +170,6 @@ def point_mass_problem(horizon, radius=0.5, dt=0.1):
         horizon=horizon, nx=4, nu=2)
 
 
-def test_augmented_lagrangian_keeps_obstacle_distance():
-    """A point mass from (0,0) to (2,0) must keep 0.5 m from an obstacle at (1, 0.05)."""
-    radius = 0.5
-    scene = Scene(jnp.array([1.0, 0.05]), jnp.array([2.0, 0.0, 0.0, 0.0]), jnp.asarray(0.0))
-    problem = point_mass_problem(30, radius)
-    cfg = ilqr.ILQRConfig(max_iterations=100, tolerance=1e-10, al_iterations=6,
-                          al_penalty=10.0, al_penalty_factor=5.0)
-    sol = jax.jit(lambda x0, U, d: ilqr.solve(problem, x0, U, d, cfg))(
-        jnp.zeros(4), jnp.zeros((30, 2)).at[:, 1].set(0.01), scene)
-    dist = jnp.linalg.norm(sol.X[:-1, :2] - scene.centre, axis=1)
-    assert float(jnp.min(dist)) >= radius - 1e-4, float(jnp.min(dist))
-    assert float(sol.max_violation) <= 1e-4
-    assert float(jnp.linalg.norm(sol.X[-1, :2] - scene.goal[:2])) < 0.05
-
-
 def point_mass_residual_problem(horizon, radius=0.5, dt=0.1, linear=False):
     """`point_mass_problem` with its costs as residuals (the fast path of
     `ilqr.cost_terms`); linear: the half-plane g = radius - (p_x - centre_x) instead."""
@@ -240,12 +225,15 @@ def test_residual_cost_terms_are_exact_gradients_and_gauss_newton_hessians(linea
     assert any(active) and not all(active), active  # both kinds of row were met
 
 
-def test_augmented_lagrangian_keeps_obstacle_distance_on_the_residual_path():
-    """The obstacle scene of the test above, solved through residuals (Gauss-Newton
-    penalty Hessians): the same distance is kept and the goal reached."""
+@pytest.mark.parametrize("make", [point_mass_problem, point_mass_residual_problem],
+                         ids=["exact_hessian", "gauss_newton"])
+def test_augmented_lagrangian_keeps_obstacle_distance(make):
+    """A point mass from (0,0) to (2,0) must keep 0.5 m from an obstacle at (1, 0.05),
+    with the costs as functions (exact Hessians) or as residuals (Gauss-Newton Hessians
+    of the residuals and of the penalty)."""
     radius = 0.5
     scene = Scene(jnp.array([1.0, 0.05]), jnp.array([2.0, 0.0, 0.0, 0.0]), jnp.asarray(0.0))
-    problem = point_mass_residual_problem(30, radius)
+    problem = make(30, radius)
     cfg = ilqr.ILQRConfig(max_iterations=100, tolerance=1e-10, al_iterations=6,
                           al_penalty=10.0, al_penalty_factor=5.0)
     sol = jax.jit(lambda x0, U, d: ilqr.solve(problem, x0, U, d, cfg))(
