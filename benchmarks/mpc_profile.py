@@ -18,8 +18,9 @@ the measured state, as `Controller.solve` and `ilqr.solve_box` do), times:
   custom_vjp per knot, its pullback vmapped over the tangent rows);
 - cost_terms: the cost derivatives (`ilqr.cost_terms`);
 - linearize_cost_terms_backward: both, then the backward pass (Riccati recursion and
-  box QPs) at the solver's initial regularisation: less the two above, what the
-  backward pass costs;
+  box QPs) at the solver's initial regularisation, in one program (XLA schedules the
+  three together, so it is not the sum of its parts: a bound on what the backward
+  pass adds);
 - tick: a whole `Controller.step`.
 
 The JSON
