@@ -270,9 +270,9 @@ def energy(params: DashParams, q, v):
     reverse mode, dotted with the tangent: the cost's residual Jacobian is forward mode
     (`ilqr.cost_terms`, one tangent per state and control direction, 19), and through the
     plain function the energy's derivative was evaluated once per direction (0.45 of
-    the 0.6 ms that the cost terms of 20 knots took on this CPU). Values and
-    derivatives of any order equal those of `dynamics.mechanical_energy`
-    (tests/test_mpc.py)."""
+    the 0.6 ms that the cost terms of 20 knots took on this CPU). Its value, first and
+    second derivatives (in the state and in the parameters) equal those of
+    `dynamics.mechanical_energy` (tests/test_mpc.py)."""
     return dynamics.mechanical_energy(params, q, v)
 
 
