@@ -23,9 +23,8 @@ the measured state, as `Controller.solve` and `ilqr.solve_box` do), times:
   pass adds);
 - tick: a whole `Controller.step`.
 
-The JSON
-also records, per step length, the knots of the trial whose foot is in contact.
-Writes benchmarks/results/mpc_profile_<backend>.json.
+The JSON also records, per step length, the knots of the trial whose foot is in
+contact. Writes benchmarks/results/mpc_profile_<backend>.json.
 """
 
 import argparse
