@@ -202,10 +202,20 @@ def settle_error(result, since: float) -> float:
     return value if np.isfinite(value) else float("inf")
 
 
+def velocity_rms(result, since: float) -> float:
+    """[m/s] the RMS velocity error from the reference from time `since` [s] to the end
+    of the run (the last sample where `since` is later)."""
+    t = np.asarray(result.t)
+    keep = t >= min(since, t[-1])
+    verr = state.velocity(result.X[keep]) - np.asarray(result.reference_velocity)[keep]
+    value = float(np.sqrt(np.mean(np.sum(verr**2, axis=1))))
+    return value if np.isfinite(value) else float("inf")
+
+
 def _finite_or_none(value):
     return float(value) if np.isfinite(value) else None
 
 
 __all__ = ["MIN_FLIGHT", "CRASH_TILT", "CRASH_REASONS", "crash", "contact_phases", "tilt",
            "injected_effort", "cumulative_effort", "passage", "status_counts", "summarize",
-           "settle_error", "speed_windows", "over_box"]
+           "settle_error", "velocity_rms", "speed_windows", "over_box"]

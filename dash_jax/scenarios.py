@@ -165,13 +165,19 @@ def evaluate(name: str, result: sim.SimResult, scenario: Scenario,
 
 
 def recentre(result: sim.SimResult, push_times=()) -> dict:
-    """{"recentre_from_s", "recentre_error_m"}: the horizontal error from the reference
-    (`metrics.settle_error`) from `RECENTRE_TIME` after the start and after the last of
-    push_times [s] (infinite entries ignored) on."""
+    """{"recentre_from_s", "recentre_error_m", "recovered_velocity_rms_mps"}: the
+    horizontal error from the reference (`metrics.settle_error`) from `RECENTRE_TIME`
+    after the start and after the last of push_times [s] (infinite entries ignored) on,
+    and the RMS velocity error (`metrics.velocity_rms`) over the run's second half from
+    that time on: the steady velocity error once a push has had the time hopping in
+    place gets to re-centre (a 0.5 m/s push late in a flight is a transient, not a
+    steady error; `summarize`'s "steady_velocity_rms_mps" keeps the whole second half)."""
     times = np.asarray(push_times, float).reshape(-1)
     since = max([0.0] + [float(v) for v in times if np.isfinite(v)]) + RECENTRE_TIME
+    steady = max(since, 0.5 * float(np.asarray(result.t)[-1]))
     return {"recentre_from_s": since,
-            "recentre_error_m": metrics.settle_error(result, since)}
+            "recentre_error_m": metrics.settle_error(result, since),
+            "recovered_velocity_rms_mps": metrics.velocity_rms(result, steady)}
 
 
 HOP_RATE = 1.5  # [hops/s] hopping in place: 15 hops in 10 s (about 0.6 s per hop)
@@ -204,8 +210,9 @@ def check(name: str, summary: dict) -> dict:
         e = s["steady_position_error_m"]
         out["steady position error < 2 cm"] = (e, e < 0.02)
     elif name == "fly":
-        e = s["steady_velocity_rms_mps"]
-        out["velocity RMS error < 0.05 m/s"] = (e, e < 0.05)
+        e = s["recovered_velocity_rms_mps"]
+        out[f"velocity RMS error < 0.05 m/s from {RECENTRE_TIME:g} s after a push"] = (
+            e, e < 0.05)
     elif name == "traverse":
         out.update({"no keep-out violation": (s["keep_out_violation_m"],
                                               s["keep_out_violation_m"] <= 0.0),

@@ -140,6 +140,30 @@ def test_recentre_error_counts_only_from_three_seconds_after_the_last_push():
     assert not scenarios.check("hop", s)[name][1]
 
 
+def test_fly_velocity_check_starts_three_seconds_after_a_late_push():
+    """An 8 s flight on its reference velocity but for a push at 4.5 s that leaves a
+    0.4 m/s error for 0.5 s: the second half's RMS (0.14 m/s) fails the check, the RMS
+    from 7.5 s (3 s after the push) sees 0.02 m/s of steady error and passes; pushed
+    at 1 s, the window is the second half, which a steady 0.1 m/s error fails."""
+    from dash_jax import scenarios
+    r = _Result(T=1600)  # 8 s
+    t = r.t
+    r.reference_velocity[:, 0] = 0.3
+    r.X[:, state.VELOCITY.start] = 0.32
+    r.X[(t > 4.5) & (t <= 5.0), state.VELOCITY.start] = 0.7
+    name = f"velocity RMS error < 0.05 m/s from {scenarios.RECENTRE_TIME:g} s after a push"
+    s = metrics.summarize(r)
+    assert s["steady_velocity_rms_mps"] == pytest.approx(np.sqrt(0.0004 + 0.16 / 8), 1e-2)
+    s.update(scenarios.recentre(r, [4.5]))
+    assert s["recovered_velocity_rms_mps"] == pytest.approx(0.02)
+    assert scenarios.check("fly", s)[name] == (pytest.approx(0.02), True)
+    r.X[:, state.VELOCITY.start] = 0.4
+    s.update(scenarios.recentre(r, [1.0]))
+    assert s["recovered_velocity_rms_mps"] == pytest.approx(0.1)
+    assert not scenarios.check("fly", s)[name][1]
+    assert metrics.velocity_rms(r, 50.0) == pytest.approx(0.1)  # the last sample
+
+
 def test_speed_windows_skip_the_strip_and_measure_forward_speed():
     """Commanded 0.3 m/s along +x; the robot does 0.3 m/s except 0.6 m/s while within
     0.5 m of a strip at x = 1.5: every window away from the strip sees no error; a 0.5
