@@ -192,24 +192,31 @@ def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
     }
 
 
+def _from(result, since: float):
+    """Mask of the samples from time `since` [s] to the end of the run (the last sample
+    where `since` is later)."""
+    t = np.asarray(result.t)
+    return t >= min(since, t[-1])
+
+
+def _finite_or_inf(value) -> float:
+    return float(value) if np.isfinite(value) else float("inf")
+
+
 def settle_error(result, since: float) -> float:
     """[m] the largest horizontal distance from the reference from time `since` [s] to
     the end of the run (the last sample where `since` is later)."""
-    t = np.asarray(result.t)
-    keep = t >= min(since, t[-1])
+    keep = _from(result, since)
     err = state.position(result.X[keep])[:, :2] - np.asarray(result.reference)[keep, :2]
-    value = float(np.max(np.linalg.norm(err, axis=1)))
-    return value if np.isfinite(value) else float("inf")
+    return _finite_or_inf(np.max(np.linalg.norm(err, axis=1)))
 
 
 def velocity_rms(result, since: float) -> float:
     """[m/s] the RMS velocity error from the reference from time `since` [s] to the end
     of the run (the last sample where `since` is later)."""
-    t = np.asarray(result.t)
-    keep = t >= min(since, t[-1])
+    keep = _from(result, since)
     verr = state.velocity(result.X[keep]) - np.asarray(result.reference_velocity)[keep]
-    value = float(np.sqrt(np.mean(np.sum(verr**2, axis=1))))
-    return value if np.isfinite(value) else float("inf")
+    return _finite_or_inf(np.sqrt(np.mean(np.sum(verr**2, axis=1))))
 
 
 def _finite_or_none(value):
