@@ -1,6 +1,6 @@
 """Does identification pay in closed loop? The Monte Carlo of a wrong model and of the fitted one.
 
-    python benchmarks/sysid_montecarlo.py --trials 32      # hop and fly, LCP plant
+    python benchmarks/sysid_montecarlo.py --trials 24      # hop, fly, traverse; LCP plant
     python benchmarks/sysid_montecarlo.py --smoke
 
 The robot (`PLANT`) is 15 % heavier than the nominal model and its spring 25 % softer.
@@ -11,7 +11,8 @@ Then `montecarlo.run` draws the default distributions around that robot, the sam
 for both controllers, and runs the harness's controller with the nominal model and with
 the identified one. Writes benchmarks/results/sysid_montecarlo_<backend>.json: the fit
 (values against the truth) and, per scenario and model, success and crash rates with
-95 % intervals and the checks that failed.
+95 % intervals and the checks that failed, and per scenario the seed-by-seed comparison
+(`montecarlo.paired`: a = nominal, b = identified, with the exact sign test).
 """
 
 import argparse
@@ -38,8 +39,8 @@ LOGS = (("hop", 10.0), ("fly", 8.0))
 
 def main(argv=None):
     parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
-    parser.add_argument("--trials", type=int, default=32)
-    parser.add_argument("--scenarios", nargs="+", default=["hop", "fly"])
+    parser.add_argument("--trials", type=int, default=24)
+    parser.add_argument("--scenarios", nargs="+", default=["hop", "fly", "traverse"])
     parser.add_argument("--batch", type=int, default=None)
     args = parser.parse_args(argv)
     trials = 2 if args.smoke else args.trials
@@ -60,16 +61,19 @@ def main(argv=None):
     harness = montecarlo.harness_controller()
     for name in args.scenarios:
         out["scenarios"][name] = {}
+        reps = []
         for label, model in (("nominal", NOMINAL), ("identified", fit.params)):
             rep = montecarlo.run(name, trials, 0, 0.6 if args.smoke else None,
                                  controller=harness, batch=args.batch, params=model,
                                  plant_params=PLANT)
+            reps.append(rep)
             out["scenarios"][name][label] = {k: rep[k] for k in (
                 "trials", "success_rate", "success_ci95", "crash_rate", "crash_ci95",
                 "failed_checks", "wall_s", "device")}
             print(f"{name} {label}: success {rep['success_rate']:.3f}, crashes "
                   f"{rep['crash_rate']:.3f}", flush=True)
-            write("sysid_montecarlo", out, args)
+        out["scenarios"][name]["paired"] = montecarlo.paired(*reps)
+        write("sysid_montecarlo", out, args)
 
 
 if __name__ == "__main__":

@@ -247,6 +247,29 @@ def wilson(successes: int, n: int, z: float = 1.96):
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def paired(a: dict, b: dict) -> dict:
+    """Two reports of the same seeds (two controllers or models) compared trial by trial,
+    for "success" and "crashed": how many seeds both, only a, only b and neither had,
+    and the two-sided exact sign test over the discordant seeds (McNemar's exact test:
+    the chance of a split at least this uneven if a and b were equally good). Raises
+    ValueError unless both hold the same seeds."""
+    rows_a = {r["seed"]: r for r in a["results"]}
+    rows_b = {r["seed"]: r for r in b["results"]}
+    if sorted(rows_a) != sorted(rows_b):
+        raise ValueError("paired reports must hold the same seeds")
+    out = {"trials": len(rows_a)}
+    for key in ("success", "crashed"):
+        pairs = [(bool(rows_a[s][key]), bool(rows_b[s][key])) for s in rows_a]
+        only_a = sum(x and not y for x, y in pairs)
+        only_b = sum(y and not x for x, y in pairs)
+        n, k = only_a + only_b, min(only_a, only_b)
+        tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n if n else 1.0
+        out[key] = {"both": sum(x and y for x, y in pairs), "only_a": only_a,
+                    "only_b": only_b, "neither": sum(not (x or y) for x, y in pairs),
+                    "sign_test_p": min(1.0, 2.0 * tail)}
+    return out
+
+
 class Runner:
     """Compiled batch runner of one scenario length and configuration (static), reused
     across batches of the same size."""
@@ -486,4 +509,4 @@ def factor_table(rep: dict) -> dict:
 
 __all__ = ["Distributions", "Trial", "draw", "traverse_duration", "default_duration",
            "STRIP_REACH", "HOPS_AFTER_TIME", "build", "Runner", "evaluate", "run", "report",
-           "write_report", "wilson", "factor_table", "MOVING"]
+           "write_report", "wilson", "paired", "factor_table", "MOVING"]

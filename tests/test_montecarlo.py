@@ -77,6 +77,24 @@ def test_wilson_interval():
     assert montecarlo.wilson(0, 10)[0] == 0.0 and montecarlo.wilson(10, 10)[1] == 1.0
 
 
+def test_paired_counts_seeds_and_gives_the_exact_sign_test():
+    def rep(flags):
+        return {"results": [{"seed": s, "success": ok, "crashed": not ok}
+                            for s, ok in enumerate(flags)]}
+
+    # 9 seeds only b passes, 1 only a, 2 both, 3 neither: p = 2 (C(10,0) + C(10,1)) / 2^10
+    a = rep([True] * 3 + [False] * 12)
+    b = rep([True, True, False] + [True] * 9 + [False] * 3)
+    out = montecarlo.paired(a, b)
+    assert out["trials"] == 15
+    assert out["success"] == {"both": 2, "only_a": 1, "only_b": 9, "neither": 3,
+                              "sign_test_p": 22 / 1024}
+    assert out["crashed"]["only_a"] == 9 and out["crashed"]["only_b"] == 1
+    assert montecarlo.paired(a, a)["success"]["sign_test_p"] == 1.0
+    with pytest.raises(ValueError, match="same seeds"):
+        montecarlo.paired(a, rep([True]))
+
+
 @pytest.fixture(scope="module")
 def small_runner():
     """One compiled batch of 3 hop trials of 0.6 s, shared by the runs below."""
