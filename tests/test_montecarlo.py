@@ -91,6 +91,14 @@ def test_paired_counts_seeds_and_gives_the_exact_sign_test():
                               "sign_test_p": 22 / 1024}
     assert out["crashed"]["only_a"] == 9 and out["crashed"]["only_b"] == 1
     assert montecarlo.paired(a, a)["success"]["sign_test_p"] == 1.0
+    # the independent reference: scipy's exact binomial test over the discordant seeds
+    from scipy.stats import binomtest
+
+    for only_a, only_b in ((1, 9), (3, 15), (5, 1), (0, 2), (7, 7)):
+        flags_a = [True] * only_a + [False] * only_b
+        flags_b = [False] * only_a + [True] * only_b
+        got = montecarlo.paired(rep(flags_a), rep(flags_b))["success"]["sign_test_p"]
+        assert got == pytest.approx(binomtest(only_a, only_a + only_b).pvalue, rel=1e-12)
     with pytest.raises(ValueError, match="same seeds"):
         montecarlo.paired(a, rep([True]))
 
