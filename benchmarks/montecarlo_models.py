@@ -1,0 +1,97 @@
+"""Which model should the controller plan with? The Monte Carlo of planning models, same seeds.
+
+    python benchmarks/montecarlo_models.py --trials 1000 --mass-scales 1.0 1.05  # GPU
+    python benchmarks/montecarlo_models.py --trials 24 --scenarios hop
+    python benchmarks/montecarlo_models.py --smoke
+
+The robot is the default distributions' (`montecarlo.Distributions` around the nominal
+robot); only the controller's model changes between arms: its body and leg masses times
+each of `--mass-scales` (1.0 is the nominal model, the default controller). A model
+heavier than the robot plans more thrust than the nominal robot needs, which is where
+the failures are one-sided: a robot heavier than its model falls short of its plans
+(the crashes of the default hop sit at thrust-to-weight ratios of 0.85 to 1.1), one
+lighter overshoots them.
+
+Every arm of a scenario runs the same seeds through one compiled batch runner (the model
+is traced data), so an arm costs its run time but no compile. Writes
+benchmarks/results/montecarlo_models_lcp_<backend>.json, rewritten after every arm: per
+scenario and arm the success and crash rates with 95 % intervals, the failed checks, the
+crash reasons and the factors that split success most (`montecarlo_baseline.summary`,
+`factor_split`), and each arm's seed-by-seed comparison with the first arm
+(`montecarlo.paired`, exact sign test); the per-trial reports go to --reports.
+"""
+
+import argparse
+import dataclasses
+import os
+import sys
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import add_output_args, output_dir, write  # noqa: E402
+from montecarlo_baseline import factor_split, summary  # noqa: E402
+
+from dash_jax import DashParams, montecarlo  # noqa: E402
+
+
+def planning_model(mass_scale: float) -> DashParams:
+    """The nominal model with its body and leg masses times `mass_scale` (inertia,
+    thrust and spring as identified)."""
+    p = DashParams.default()
+    return dataclasses.replace(p, body_mass=p.body_mass * mass_scale,
+                               leg_mass=p.leg_mass * mass_scale)
+
+
+def main(argv=None):
+    parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser.add_argument("--trials", type=int, default=24)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--scenarios", nargs="+", default=["hop", "fly", "traverse"])
+    parser.add_argument("--mass-scales", type=float, nargs="+", default=[1.0, 1.05],
+                        help="model mass over the nominal, one arm each; the first is "
+                             "the reference of the paired comparisons")
+    parser.add_argument("--batch", type=int, default=None)
+    parser.add_argument("--reports", default=None, help="folder of the per-trial reports")
+    args = parser.parse_args(argv)
+    if any(not s > 0 for s in args.mass_scales):
+        raise SystemExit(f"--mass-scales must be positive, got {args.mass_scales}")
+    trials = 2 if args.smoke else args.trials
+    args.out = output_dir(args)
+    reports = args.reports or os.path.join(args.out, "montecarlo_reports")
+    controller, config = montecarlo.harness_controller(), montecarlo.loop_config()
+    nominal = DashParams.default()
+    out = {"plant": "lcp", "trials": trials, "first_seed": args.first_seed,
+           "mass_scales": args.mass_scales, "scenarios": {}}
+    for name in args.scenarios:
+        duration = 0.3 if args.smoke else montecarlo.default_duration(
+            name, montecarlo.Distributions())
+        runner = montecarlo.Runner(controller, config,
+                                   int(round(duration / controller.config.dt)))
+        entry = out["scenarios"][name] = {}
+        reps = []
+        for scale in args.mass_scales:
+            label = f"mass x{scale:g}"
+
+            def progress(done, total, rep, label=label, name=name):
+                print(f"{name} {label}: {done}/{total} trials, success "
+                      f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
+                      f"{rep['wall_s']:.0f} s", flush=True)
+
+            rep = montecarlo.run(
+                name, trials, args.first_seed, duration, config, controller,
+                batch=args.batch, params=planning_model(scale), plant_params=nominal,
+                runner=runner, progress=progress,
+                out_dir=os.path.join(reports, f"models_{name}_mass{scale:g}"))
+            reps.append(rep)
+            entry[label] = {**summary(rep),
+                            "success_low_vs_high_third_of_each_factor": factor_split(rep)}
+            if len(reps) > 1:
+                entry[label]["paired_with_first"] = montecarlo.paired(reps[0], rep)
+            write("montecarlo_models_lcp", out, args)
+
+
+if __name__ == "__main__":
+    main()
