@@ -16,9 +16,11 @@ Every arm of a scenario runs the same seeds through one compiled batch runner (t
 is traced data), so an arm costs its run time but no compile. Writes
 benchmarks/results/montecarlo_models_lcp_<backend>.json, rewritten after every arm: per
 scenario and arm the success and crash rates with 95 % intervals, the failed checks, the
-crash reasons and the factors that split success most (`montecarlo_baseline.summary`,
-`factor_split`), and each arm's seed-by-seed comparison with the first arm
-(`montecarlo.paired`, exact sign test); the per-trial reports go to --reports.
+crash reasons, the factors that split success most (`montecarlo_baseline.summary`,
+`factor_split`) and the success and crash rates by the robot's thrust-to-weight ratio
+against the nominal (`by_thrust_to_weight`), and each arm's seed-by-seed comparison
+with the first arm (`montecarlo.paired`, exact sign test); the per-trial reports go to
+--reports.
 """
 
 import argparse
@@ -27,6 +29,7 @@ import os
 import sys
 
 import jax
+import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
@@ -43,6 +46,30 @@ def planning_model(mass_scale: float) -> DashParams:
     p = DashParams.default()
     return dataclasses.replace(p, body_mass=p.body_mass * mass_scale,
                                leg_mass=p.leg_mass * mass_scale)
+
+
+# bins of the drawn robot's thrust scale over its mass scale (the Distributions give 0.82
+# to 1.22)
+RATIO_EDGES = (0.8, 0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15, 1.25)
+
+
+def by_thrust_to_weight(rep, edges=RATIO_EDGES) -> dict:
+    """{"lo-hi": {"trials", "success_rate", "crash_rate"}} of a report's trials binned by
+    the robot's thrust-to-weight ratio against the nominal robot's (thrust_scale /
+    mass_scale of the draws: 1 is the nominal ratio)."""
+    rows = rep["results"]
+    ratio = np.array([r["factors"]["thrust_scale"] / r["factors"]["mass_scale"]
+                      for r in rows])
+    success = np.array([r["success"] for r in rows], float)
+    crashed = np.array([r["crashed"] for r in rows], float)
+    out = {}
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        inside = (ratio >= lo) & (ratio < hi)
+        if inside.any():
+            out[f"{lo:.2f}-{hi:.2f}"] = {"trials": int(inside.sum()),
+                                         "success_rate": float(success[inside].mean()),
+                                         "crash_rate": float(crashed[inside].mean())}
+    return out
 
 
 def main(argv=None):
@@ -87,7 +114,8 @@ def main(argv=None):
                 out_dir=os.path.join(reports, f"models_{name}_mass{scale:g}"))
             reps.append(rep)
             entry[label] = {**summary(rep),
-                            "success_low_vs_high_third_of_each_factor": factor_split(rep)}
+                            "success_low_vs_high_third_of_each_factor": factor_split(rep),
+                            "by_thrust_to_weight": by_thrust_to_weight(rep)}
             if len(reps) > 1:
                 entry[label]["paired_with_first"] = montecarlo.paired(reps[0], rep)
             write("montecarlo_models_lcp", out, args)
