@@ -36,6 +36,7 @@ declare -A skipped=(
     [montecarlo_baseline.py]="its smoke run takes about 4 minutes of CPU; run it by hand"
     [sysid_trajectory.py]="its smoke run compiles three closed loops and six fits (about 9 minutes of CPU); tests/test_sysid.py covers the fit"
     [montecarlo_factors.py]="its smoke run compiles a Monte Carlo batch per scenario (about 2 minutes of CPU each); run it by hand"
+    [montecarlo_seeds.py]="its smoke run compiles two Monte Carlo batches (about 3 minutes of CPU); run it by hand"
     [montecarlo_models.py]="its smoke run compiles a Monte Carlo batch (about 80 s of CPU); run it by hand"
     [sysid_montecarlo.py]="its smoke run compiles two closed loops, a fit and two Monte Carlo batches (about 6 minutes of CPU); run it by hand"
 )

@@ -341,8 +341,10 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         dist: Distributions | None = None, batch: int | None = None,
         out_dir: str | None = None, progress=None, dtype=jnp.float64,
         params: DashParams | None = None, plant_params: DashParams | None = None,
-        devices=None, runner: Runner | None = None, weights=None) -> dict:
-    """Run `trials` trials of scenario `name` with seeds seed .. seed + trials - 1.
+        devices=None, runner: Runner | None = None, weights=None, seeds=None) -> dict:
+    """Run `trials` trials of scenario `name` with seeds seed .. seed + trials - 1, or
+    with the listed `seeds` (then trials must be their number), e.g. the failed seeds
+    of an earlier report under another controller.
 
     batch: trials per compiled batch (default: 4 per device on a CPU, see the module
     docstring, 256 per device otherwise); out_dir: the JSON report is rewritten there
@@ -362,6 +364,10 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
         raise ValueError(f"unknown scenario {name!r}; choose from {list(scenarios.SCENARIOS)}")
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
+    seeds = list(range(seed, seed + trials)) if seeds is None else [int(s) for s in seeds]
+    if len(seeds) != trials or len(set(seeds)) != trials:
+        raise ValueError(f"seeds must be {trials} distinct seeds, got {len(seeds)} "
+                         f"({len(set(seeds))} distinct)")
     dist = dist or Distributions()
     controller = controller or harness_controller(dist)
     config = config or loop_config()
@@ -373,7 +379,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     if not config.plant_kind.jittable:
         if len(variants) > 1:
             raise ValueError("a host plant (MuJoCo C) runs one weights variant at a time")
-        return _run_host(name, trials, seed, duration, config, controller, dist, out_dir,
+        return _run_host(name, seeds, duration, config, controller, dist, out_dir,
                          progress, dtype, params, plant_params, variants[0])
     if runner is None:
         runner = Runner(controller, config, ticks, devices)
@@ -383,7 +389,7 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     cpu = runner.devices[0].platform == "cpu"
     batch = batch or (4 if cpu else 256) * len(runner.devices)
     results, start = [], time.perf_counter()
-    jobs = [(s, v) for s in range(seed, seed + trials) for v in range(len(variants))]
+    jobs = [(s, v) for s in seeds for v in range(len(variants))]
 
     def inputs(first):
         these = jobs[first:first + batch]
@@ -426,14 +432,14 @@ def run(name: str, trials: int, seed: int = 0, duration: float | None = None,
     return rep
 
 
-def _run_host(name, trials, seed, duration, config, controller, dist, out_dir, progress,
+def _run_host(name, seeds, duration, config, controller, dist, out_dir, progress,
               dtype, params, plant_params, weights) -> dict:
     """`run` on a plant that steps on the host (MuJoCo C): the trials one after another
     through `sim.simulate` with one shared tick (`sim.make_host_tick`), each with the
     draws, conditions and noise key of its seed, as a batch would give it."""
     tick = sim.make_host_tick(controller, config)
     results, start = [], time.perf_counter()
-    for s in range(seed, seed + trials):
+    for s in seeds:
         trial = draw(s, name, duration, dist)
         sc, pl, cond, x0 = build(trial, name, duration, params, dtype, plant_params,
                                  weights)
@@ -445,7 +451,7 @@ def _run_host(name, trials, seed, duration, config, controller, dist, out_dir, p
         if out_dir is not None:
             write_report(rep, out_dir)
         if progress is not None:
-            progress(len(results), trials, rep)
+            progress(len(results), len(seeds), rep)
     return rep
 
 

@@ -137,6 +137,19 @@ def test_weights_variants_run_side_by_side(small_report, small_runner):
     assert [p["results"][0]["variant"] for p in parts] == [0, 1, 2]
 
 
+def test_listed_seeds_rerun_those_trials(small_report, small_runner):
+    """`seeds` runs the listed seeds, in their order, each as the contiguous run gave it
+    (another lane of another batch)."""
+    rep, _ = small_report
+    listed = montecarlo.run("hop", 3, duration=0.6, controller=SMALL, batch=3,
+                            runner=small_runner, seeds=[13, 11, 20])
+    assert [r["seed"] for r in listed["results"]] == [13, 11, 20]
+    plain = {r["seed"]: r["metrics"] for r in rep["results"]}
+    for r in listed["results"][:2]:
+        for k, v in plain[r["seed"]].items():
+            assert r["metrics"][k] == (v if v is None else pytest.approx(v, rel=1e-9)), k
+
+
 def test_a_small_monte_carlo_reports_every_trial(small_report):
     rep, out = small_report
     assert rep["trials"] == 3 and [r["seed"] for r in rep["results"]] == [11, 12, 13]
@@ -200,6 +213,10 @@ def test_bad_arguments(params):
         montecarlo.run("cartwheel", 1)
     with pytest.raises(ValueError, match="trials"):
         montecarlo.run("hop", 0)
+    with pytest.raises(ValueError, match="seeds"):
+        montecarlo.run("hop", 2, seeds=[1, 2, 3])
+    with pytest.raises(ValueError, match="distinct"):
+        montecarlo.run("hop", 2, seeds=[4, 4])
     assert set(scenarios.DURATIONS) == set(scenarios.SCENARIOS)
 
 

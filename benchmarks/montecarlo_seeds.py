@@ -1,0 +1,104 @@
+"""Chosen seeds of an earlier Monte Carlo report under two controllers, seed by seed.
+
+    python benchmarks/montecarlo_seeds.py hop \
+        --report benchmarks/results/montecarlo_reports/models_gpu/hop_mass1.json.gz \
+        --pick crashed:16:48 succeeded:8:24 --mpc-a vane_margin=1.0 --mpc-b vane_margin=0.8
+    python benchmarks/montecarlo_seeds.py hop --report ... --smoke
+
+A thousand-trial run on a GPU finds where a controller fails; a CPU can then rerun a
+sample of those seeds (`--pick KIND:START:STOP`: the report's crashed, succeeded or
+failed seeds, in seed order, that slice) under the harness's controller with two sets of
+`MPCConfig` overrides, the same seeds for both (`montecarlo.run(seeds=...)`), and compare
+them trial by trial (`montecarlo.paired`, exact sign test). Such a sample is enriched in
+failures, so its rates are not the distribution's; the paired comparison is what it is
+for. A trial rerun on another machine may end otherwise (the closed loop turns rounding
+into another trajectory), so both arms run here. Writes
+benchmarks/results/montecarlo_seeds_<scenario>_<tag>_<backend>.json: the seeds, each
+arm's options, rates, failed checks and per-seed outcomes, and the paired comparison.
+"""
+
+import argparse
+import ast
+import gzip
+import json
+import os
+import sys
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import add_output_args, output_dir, write  # noqa: E402
+
+from dash_jax import montecarlo, mpc, scenarios  # noqa: E402
+
+KINDS = {"crashed": lambda r: r["crashed"], "succeeded": lambda r: r["success"],
+         "failed": lambda r: not r["success"]}
+
+
+def load_report(path: str) -> dict:
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        return json.load(f)
+
+
+def pick(report: dict, specs) -> list[int]:
+    """The seeds named by `specs` ("KIND:START:STOP", KIND one of `KINDS`), in order."""
+    rows = sorted(report["results"], key=lambda r: r["seed"])
+    seeds = []
+    for spec in specs:
+        kind, start, stop = spec.split(":")
+        if kind not in KINDS:
+            raise SystemExit(f"--pick {spec!r}: KIND must be one of {sorted(KINDS)}")
+        chosen = [r["seed"] for r in rows if KINDS[kind](r)][int(start):int(stop)]
+        seeds += [s for s in chosen if s not in seeds]
+    if not seeds:
+        raise SystemExit(f"--pick {specs}: no seeds")
+    return seeds
+
+
+def overrides(items) -> dict:
+    out = {}
+    for item in items:
+        field, _, value = item.partition("=")
+        if field not in mpc.MPCConfig.__dataclass_fields__ or not value:
+            raise SystemExit(f"{item!r}: expected FIELD=VALUE with an MPCConfig field")
+        out[field] = ast.literal_eval(value)
+    return out
+
+
+def main(argv=None):
+    parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser.add_argument("scenario", choices=sorted(scenarios.SCENARIOS))
+    parser.add_argument("--report", required=True, help="a montecarlo report (.json[.gz])")
+    parser.add_argument("--pick", nargs="+", default=["crashed:0:16", "succeeded:0:8"])
+    parser.add_argument("--mpc-a", nargs="*", default=[], metavar="FIELD=VALUE")
+    parser.add_argument("--mpc-b", nargs="*", default=[], metavar="FIELD=VALUE")
+    parser.add_argument("--tag", default=None, help="file name tag (default from --mpc-b)")
+    args = parser.parse_args(argv)
+    seeds = pick(load_report(args.report), args.pick)[:2 if args.smoke else None]
+    duration = 0.3 if args.smoke else None
+    arms = {"a": overrides(args.mpc_a), "b": overrides(args.mpc_b)}
+    tag = args.tag or "_".join(f"{k}{v}" for k, v in arms["b"].items()) or "default"
+    out = {"scenario": args.scenario, "report": args.report, "pick": args.pick,
+           "seeds": seeds, "arms": {}}
+    args.out = output_dir(args)
+    reps = []
+    for label, opts in arms.items():
+        rep = montecarlo.run(args.scenario, len(seeds), duration=duration,
+                             controller=montecarlo.harness_controller(**opts), seeds=seeds)
+        reps.append(rep)
+        out["arms"][label] = {
+            "mpc_options": opts, **{k: rep[k] for k in (
+                "trials", "success_rate", "crash_rate", "failed_checks", "wall_s", "device")},
+            "outcomes": {r["seed"]: {"success": r["success"], "crashed": r["crashed"]}
+                         for r in rep["results"]}}
+        print(f"{args.scenario} {label} {opts}: success {rep['success_rate']:.3f}, "
+              f"crashes {rep['crash_rate']:.3f}", flush=True)
+    out["paired"] = montecarlo.paired(*reps)
+    write(f"montecarlo_seeds_{args.scenario}_{tag}", out, args)
+
+
+if __name__ == "__main__":
+    main()
