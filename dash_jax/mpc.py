@@ -179,7 +179,35 @@ class MPCConfig:
     (`benchmarks/results/montecarlo_lcp_state_filter_v05{,_from24}_cpu.json` against
     `montecarlo_lcp_return_time0.0_cpu.json`, `montecarlo_lcp_hop_from24_cpu.json`,
     `montecarlo_lcp_cold1_margin50_cpu.json`): more hops that re-centre, as many
-    crashes or more, nothing 48 seeds can tell apart.
+    crashes or more, nothing 48 seeds can tell apart;
+    vane_margin: the plans count on this fraction of the vanes' identified effect (c4,
+    `planning_task`): a robustness margin for what the vanes lose between plan and
+    robot (the servos' slew, the rotors' lag under the vanes' thrust-proportional
+    force, latency; the vanes are at their stops at 5 % of a hop's plant steps and 24 %
+    of a traverse's), so a plan that needs a moment asks for it with more angle or more
+    thrust. Default 0.8. The measure: 1000 trials per scenario on one NVIDIA H100,
+    default distributions, margin 1 (`benchmarks/results/montecarlo_models_lcp_gpu.json`,
+    arm "mass x1"): hop 25.8 % successes / 17.7 % crashes, traverse 3.6 / 37.7, fly
+    78.5 / 0, with hop's success rising from 10 % to 45 % from the lowest to the
+    highest sixth of the drawn vane effectiveness (0.85 to 1.15) and its crashes
+    falling from 26 % to 12 %. With the margin, on this 2-core CPU, seeds 0 to 23 of
+    the default distributions, successes / crashes: hop 10 / 3 against 4 / 4, traverse
+    6 / 5 against 1 / 8, fly 22 / 0 against 22 / 0; over the three, 13 seeds succeed
+    with the margin alone and 2 without it alone (exact sign test p = 0.007)
+    (`benchmarks/results/montecarlo_lcp_vane_margin0.8_cpu.json`, its "paired").
+    Rerunning 48 seeds of the GPU run's hop (32 that crashed, 16 that succeeded;
+    `benchmarks/results/montecarlo_seeds_hop_vane_margin0.8_cpu.json`, made by
+    `benchmarks/montecarlo_seeds.py`) both ways: 16 / 7 against 10 / 20 (crashes:
+    16 seeds without the margin alone, 3 with it alone, p = 0.004). The price: in the ideal loop
+    the traverse flies its approach to the strip instead of hopping it (0 hops before
+    it, 311 N s of injected effort against 227; `scenarios_lcp_cpu.json`), and under
+    the default distributions 6 of 24 traverse trials hop fewer than 3 times before
+    the strip against 2. A margin of 0.9 kept the ideal traverse hopping (5 hops
+    before) but gave traverse 1 / 6 on seeds 0 to 23 (throwaway run). Tried and not the
+    lever (hop, the same 48 seeds, throwaway runs): a stiffer attitude loop alone (its
+    K_R and K_w times 1.25, which is what the margin does to the inner loop if given to
+    it) 9 / 18 against 10 / 20; a lower vane-angle weight (R 0.3 instead of 1) 4 / 7
+    against 7 / 8 on 24 others.
     """
 
     horizon: int = 20
@@ -204,6 +232,7 @@ class MPCConfig:
     return_time: float = 0.0
     return_speed: float = 0.3
     state_filter: tuple = (0.0, 0.0, 0.0, 0.0)
+    vane_margin: float = 0.8
 
     def __post_init__(self):
         def need(ok, name, rule):
@@ -215,7 +244,7 @@ class MPCConfig:
         need(isinstance(self.iterations, int) and self.iterations >= 1, "iterations",
              "an int >= 1")
         for name in ("dt", "al_penalty", "max_reference_distance", "max_state_age",
-                     "mu_init"):
+                     "mu_init", "vane_margin"):
             value = getattr(self, name)
             need(isinstance(value, (int, float)) and np.isfinite(value) and value > 0, name,
                  "a finite positive number")
@@ -463,9 +492,21 @@ class Controller:
             params, params.total_mass * (params.gravity - self.config.fallback_descent)
             / thrust_gain, dtype)
 
+    def planning_task(self, task: Task) -> Task:
+        """The task with the model the plans count on: the vanes' coefficient c4 times
+        `MPCConfig.vane_margin` (1: the parameters as given). Everything the controller
+        computes from its model (plans, the delay prediction, the cold starts) uses it;
+        the inner attitude loop keeps the task's own parameters."""
+        margin = self.config.vane_margin
+        if margin == 1.0:
+            return task
+        p = task.params
+        return dataclasses.replace(task, params=dataclasses.replace(p, c4=p.c4 * margin))
+
     def init(self, task: Task, x0, t=0.0) -> ControllerState:
         """A cold controller state: hover-thrust controls rolled out from x0 (or from a
         hover state where x0 is unusable)."""
+        task = self.planning_task(task)
         x0 = jnp.asarray(x0)
         dtype = x0.dtype
         params = task.params
@@ -488,7 +529,10 @@ class Controller:
     def check_inputs(self, task: Task, x, t, state_time, cs: ControllerState) -> InputCheck:
         """Stage 1: is the state valid and fresh, the task data finite? Where not, the
         plan's prediction for this tick stands in for x."""
-        check = InputCheck(state.is_valid(x), (t - state_time) <= self.config.max_state_age,
+        # an array even for Python floats t and state_time: `~` of a Python bool is -2,
+        # which `status` would read as stale
+        fresh = jnp.asarray(t - state_time) <= self.config.max_state_age
+        check = InputCheck(state.is_valid(x), fresh,
                            task_lib.reference_finite(task), task_lib.obstacles_finite(task),
                            task_lib.model_finite(task), x)
         return check._replace(x=jnp.where(check.usable, x, cs.X[1]))
@@ -660,6 +704,7 @@ class Controller:
         """One tick at time t [s] from the measured state x (15,) taken at `state_time`
         (default t). Returns (Command, ControllerState, ControlInfo)."""
         cs = controller_state
+        task = self.planning_task(task)
         x = jnp.asarray(x)
         state_time = t if state_time is None else state_time
         check = self.check_inputs(task, x, t, state_time, cs)

@@ -150,7 +150,8 @@ def test_validation_errors(params, controller):
     ("cold_start_margin", -0.1), ("cold_start_margin", float("inf")),
     ("thrust_gain_rate", -0.1), ("thrust_gain_rate", 1.5), ("thrust_gain_limits", (1.1, 1.2)),
     ("thrust_gain_limits", (0.9,)), ("thrust_gain_limits", (0.0, 1.2)),
-    ("return_time", -1.0), ("return_speed", float("nan"))])
+    ("return_time", -1.0), ("return_speed", float("nan")), ("vane_margin", 0.0),
+    ("vane_margin", float("nan"))])
 def test_config_rejects_every_bad_field(field, value):
     with pytest.raises(ValueError, match=field):
         mpc.MPCConfig(**{field: value})
@@ -432,6 +433,34 @@ def test_best_start_keeps_the_cheapest_feasible_solution():
     assert pick([500.0, warm - 0.01, 900.0], [0.0] * 3, [ok] * 3, controller=sticky) == 1
     assert pick([1.0, 2.0, 3.0], [0.3, 0.1, 0.2], [ok, ok, ok]) == 1
     assert pick([1.0, 2.0, 3.0], [0.3, 0.1, 0.2], [ok, bad, ok]) == 2
+
+
+def test_vane_margin_plans_with_weaker_vanes(params):
+    """`vane_margin` f: a tick on the task is the tick of the unmargined controller on
+    the task whose c4 is f times as large (the plan, the prediction and the cold state
+    use that model), and it differs from the unmargined tick on the task itself (short
+    horizon, one start, a tilted and turning state, 20 ms of latency to predict over).
+    The tick's time is a Python float, fixed at trace time: the state is fresh (the
+    freshness check once read `~True`, -2, as stale)."""
+    config = mpc.MPCConfig(horizon=6, cold_starts=(), actuation_latency=0.02)
+    task = _hover_task(params)
+    weak = dataclasses.replace(task, params=dataclasses.replace(params, c4=params.c4 * 0.8))
+    margined = mpc.Controller(dataclasses.replace(config, vane_margin=0.8))
+    plain = mpc.Controller(config)
+    assert plain.planning_task(task) is task
+    assert float(margined.planning_task(task).params.c4) == pytest.approx(0.8 * params.c4)
+    x = state.make_state((0.0, 0.0, 1.2), quat.from_axis_angle(jnp.array([1.0, 0, 0]), 0.03),
+                         0.0, (0.1, -0.05, 0.0), (0.1, 0.0, 0.0), 0.0)
+    tick = jax.jit(lambda c, task, cs: c.step(task, x, 0.0, cs), static_argnums=0)
+    a = tick(margined, task, margined.init(task, x))
+    b = tick(plain, weak, plain.init(weak, x))
+    c = tick(plain, task, plain.init(task, x))
+    for leaf_a, leaf_b in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b),
+                              strict=True):
+        np.testing.assert_allclose(np.asarray(leaf_a), np.asarray(leaf_b), atol=1e-12)
+    vanes_a, vanes_c = np.asarray(a[2].U[:, 1:]), np.asarray(c[2].U[:, 1:])
+    assert np.max(np.abs(vanes_a - vanes_c)) > 1e-3
+    assert int(a[2].status) == ControlStatus.OK
 
 
 def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
