@@ -185,7 +185,11 @@ class MPCConfig:
     robot (the servos' slew, the rotors' lag under the vanes' thrust-proportional
     force, latency; the vanes are at their stops at 5 % of a hop's plant steps and 24 %
     of a traverse's), so a plan that needs a moment asks for it with more angle or more
-    thrust. Default 0.8. The measure: 1000 trials per scenario on one NVIDIA H100,
+    thrust. Off by default (1): 0.8 wins the Monte Carlo below but makes the ideal-loop
+    traverse, the README's first command, fly its approach instead of hopping it (the
+    suite's shortened traverse in `tests/test_sim.py` asserts those hops), and one
+    controller must hop wherever contact is feasible. The measure: 1000 trials per
+    scenario on one NVIDIA H100,
     default distributions, margin 1 (`benchmarks/results/montecarlo_models_lcp_gpu.json`,
     arm "mass x1"): hop 25.8 % successes / 17.7 % crashes, traverse 3.6 / 37.7, fly
     78.5 / 0, with hop's success rising from 10 % to 45 % from the lowest to the
@@ -200,7 +204,8 @@ class MPCConfig:
     `benchmarks/montecarlo_seeds.py`) both ways: 16 / 7 against 10 / 20 (crashes:
     16 seeds without the margin alone, 3 with it alone, p = 0.004). The price: in the ideal loop
     the traverse flies its approach to the strip instead of hopping it (0 hops before
-    it, 311 N s of injected effort against 227; `scenarios_lcp_cpu.json`), and under
+    it, 311 N s of injected effort against 227;
+    `benchmarks/results/scenarios_lcp_vane_margin0.8_cpu.json`), and under
     the default distributions 6 of 24 traverse trials hop fewer than 3 times before
     the strip against 2. A margin of 0.9 kept the ideal traverse hopping (5 hops
     before) but gave traverse 1 / 6 on seeds 0 to 23 (throwaway run). Tried and not the
@@ -232,7 +237,7 @@ class MPCConfig:
     return_time: float = 0.0
     return_speed: float = 0.3
     state_filter: tuple = (0.0, 0.0, 0.0, 0.0)
-    vane_margin: float = 0.8
+    vane_margin: float = 1.0
 
     def __post_init__(self):
         def need(ok, name, rule):
