@@ -552,8 +552,15 @@ def test_faults_are_visible_after_fault_after(emulators):
     process.ready()
     client.stream(protocol.disarmed_actuators())
     client.wait(1.1)
-    assert client.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                          protocol.PX4_MAIN_MODE["OFFBOARD"]) == mav.MAV_RESULT_ACCEPTED
+    # the emulator's clock may lag the wall clock on a loaded machine (two test workers):
+    # its proof of the stream (OFFBOARD_PROOF_S) can still be short here, so ask again
+    for _ in range(8):
+        result = client.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                protocol.PX4_MAIN_MODE["OFFBOARD"])
+        if result == mav.MAV_RESULT_ACCEPTED:
+            break
+        client.wait(0.25)
+    assert result == mav.MAV_RESULT_ACCEPTED
     assert client.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     client.wait(FAULT_AFTER + 0.8)
     client.stream(None)
