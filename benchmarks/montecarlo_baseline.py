@@ -47,6 +47,17 @@ CONTROLLERS = {"current": ({}, {}),
                "baseline": ({"compensate_delay": False}, {"rotor_lead": 0.0})}
 
 
+def mpc_overrides(items) -> dict:
+    """{field: value} of FIELD=VALUE items naming `MPCConfig` fields (Python literals)."""
+    out = {}
+    for item in items:
+        field, _, value = item.partition("=")
+        if field not in mpc.MPCConfig.__dataclass_fields__ or not value:
+            raise SystemExit(f"{item!r}: expected FIELD=VALUE with an MPCConfig field")
+        out[field] = ast.literal_eval(value)
+    return out
+
+
 def factor_split(rep):
     """{factor: (success in its lowest third, in its highest third)}, most split first."""
     out = {}
@@ -109,12 +120,7 @@ def main(argv=None):
                              "thrust_gain_rate=0; the label gains _<field><value>")
     args = parser.parse_args(argv)
     trials = 2 if args.smoke else args.trials
-    extra = {}
-    for item in args.mpc:
-        field, _, value = item.partition("=")
-        if field not in mpc.MPCConfig.__dataclass_fields__ or not value:
-            raise SystemExit(f"--mpc {item!r}: expected FIELD=VALUE with an MPCConfig field")
-        extra[field] = ast.literal_eval(value)
+    extra = mpc_overrides(args.mpc)
     mpc_options, loop_options = CONTROLLERS[args.controller]
     if args.iterations is not None:
         mpc_options = {**mpc_options, "iterations": args.iterations}

@@ -18,7 +18,6 @@ arm's options, rates, failed checks and per-seed outcomes, and the paired compar
 """
 
 import argparse
-import ast
 import gzip
 import json
 import os
@@ -30,8 +29,9 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
+from montecarlo_baseline import mpc_overrides  # noqa: E402
 
-from dash_jax import montecarlo, mpc, scenarios  # noqa: E402
+from dash_jax import montecarlo, scenarios  # noqa: E402
 
 KINDS = {"crashed": lambda r: r["crashed"], "succeeded": lambda r: r["success"],
          "failed": lambda r: not r["success"]}
@@ -58,16 +58,6 @@ def pick(report: dict, specs) -> list[int]:
     return seeds
 
 
-def overrides(items) -> dict:
-    out = {}
-    for item in items:
-        field, _, value = item.partition("=")
-        if field not in mpc.MPCConfig.__dataclass_fields__ or not value:
-            raise SystemExit(f"{item!r}: expected FIELD=VALUE with an MPCConfig field")
-        out[field] = ast.literal_eval(value)
-    return out
-
-
 def main(argv=None):
     parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     parser.add_argument("scenario", choices=sorted(scenarios.SCENARIOS))
@@ -79,7 +69,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     seeds = pick(load_report(args.report), args.pick)[:2 if args.smoke else None]
     duration = 0.3 if args.smoke else None
-    arms = {"a": overrides(args.mpc_a), "b": overrides(args.mpc_b)}
+    arms = {"a": mpc_overrides(args.mpc_a), "b": mpc_overrides(args.mpc_b)}
     tag = args.tag or "_".join(f"{k}{v}" for k, v in arms["b"].items()) or "default"
     out = {"scenario": args.scenario, "report": args.report, "pick": args.pick,
            "seeds": seeds, "arms": {}}

@@ -181,38 +181,38 @@ class MPCConfig:
     `montecarlo_lcp_cold1_margin50_cpu.json`): more hops that re-centre, as many
     crashes or more, nothing 48 seeds can tell apart;
     vane_margin: the plans count on this fraction of the vanes' identified effect (c4,
-    `planning_task`): a robustness margin for what the vanes lose between plan and
-    robot (the servos' slew, the rotors' lag under the vanes' thrust-proportional
-    force, latency; the vanes are at their stops at 5 % of a hop's plant steps and 24 %
-    of a traverse's), so a plan that needs a moment asks for it with more angle or more
+    `planning_task`): a robustness margin for what the vanes lose between plan and robot
+    (the servos' slew, the rotors' lag under the vanes' thrust-proportional force,
+    latency; the vanes are at their stops at 5 % of a hop's plant steps and 24 % of a
+    traverse's), so a plan that needs a moment asks for it with more angle or more
     thrust. Off by default (1): 0.8 wins the Monte Carlo below but makes the ideal-loop
     traverse, the README's first command, fly its approach instead of hopping it (the
     suite's shortened traverse in `tests/test_sim.py` asserts those hops), and one
     controller must hop wherever contact is feasible. The measure: 1000 trials per
-    scenario on one NVIDIA H100,
-    default distributions, margin 1 (`benchmarks/results/montecarlo_models_lcp_gpu.json`,
-    arm "mass x1"): hop 25.8 % successes / 17.7 % crashes, traverse 3.6 / 37.7, fly
-    78.5 / 0, with hop's success rising from 10 % to 45 % from the lowest to the
-    highest sixth of the drawn vane effectiveness (0.85 to 1.15) and its crashes
-    falling from 26 % to 12 %. With the margin, on this 2-core CPU, seeds 0 to 23 of
-    the default distributions, successes / crashes: hop 10 / 3 against 4 / 4, traverse
-    6 / 5 against 1 / 8, fly 22 / 0 against 22 / 0; over the three, 13 seeds succeed
-    with the margin alone and 2 without it alone (exact sign test p = 0.007)
+    scenario on one NVIDIA H100, default distributions, margin 1
+    (`benchmarks/results/montecarlo_models_lcp_gpu.json`, arm "mass x1"): hop 25.8 %
+    successes / 17.7 % crashes, traverse 3.6 / 37.7, fly 78.5 / 0, with hop's success
+    rising from 10 % to 45 % from the lowest to the highest sixth of the drawn vane
+    effectiveness (0.85 to 1.15) and its crashes falling from 26 % to 12 %. With the
+    margin, on this 2-core CPU, seeds 0 to 23 of the default distributions, successes /
+    crashes: hop 10 / 3 against 4 / 4, traverse 6 / 5 against 1 / 8, fly 22 / 0 against
+    22 / 0; over the three, 13 seeds succeed with the margin alone and 2 without it
+    alone (exact sign test p = 0.007)
     (`benchmarks/results/montecarlo_lcp_vane_margin0.8_cpu.json`, its "paired").
     Rerunning 48 seeds of the GPU run's hop (32 that crashed, 16 that succeeded;
     `benchmarks/results/montecarlo_seeds_hop_vane_margin0.8_cpu.json`, made by
-    `benchmarks/montecarlo_seeds.py`) both ways: 16 / 7 against 10 / 20 (crashes:
-    16 seeds without the margin alone, 3 with it alone, p = 0.004). The price: in the ideal loop
-    the traverse flies its approach to the strip instead of hopping it (0 hops before
-    it, 311 N s of injected effort against 227;
-    `benchmarks/results/scenarios_lcp_vane_margin0.8_cpu.json`), and under
-    the default distributions 6 of 24 traverse trials hop fewer than 3 times before
-    the strip against 2. A margin of 0.9 kept the ideal traverse hopping (5 hops
-    before) but gave traverse 1 / 6 on seeds 0 to 23 (throwaway run). Tried and not the
-    lever (hop, the same 48 seeds, throwaway runs): a stiffer attitude loop alone (its
-    K_R and K_w times 1.25, which is what the margin does to the inner loop if given to
-    it) 9 / 18 against 10 / 20; a lower vane-angle weight (R 0.3 instead of 1) 4 / 7
-    against 7 / 8 on 24 others.
+    `benchmarks/montecarlo_seeds.py`) both ways: 16 / 7 against 10 / 20 (crashes: 16
+    seeds without the margin alone, 3 with it alone, p = 0.004). The price: in the ideal
+    loop the traverse flies its approach to the strip instead of hopping it (0 hops
+    before it, 311 N s of injected effort against 227;
+    `benchmarks/results/scenarios_lcp_vane_margin0.8_cpu.json`), and under the default
+    distributions 6 of 24 traverse trials hop fewer than 3 times before the strip
+    against 2. A margin of 0.9 kept the ideal traverse hopping (5 hops before) but gave
+    traverse 1 / 6 on seeds 0 to 23 (throwaway run). Tried and not the lever (hop, the
+    same 48 seeds, throwaway runs): a stiffer attitude loop alone (its K_R and K_w times
+    1.25, which is what the margin does to the inner loop if given to it) 9 / 18 against
+    10 / 20; a lower vane-angle weight (R 0.3 instead of 1) 4 / 7 against 7 / 8 on 24
+    others.
     """
 
     horizon: int = 20
