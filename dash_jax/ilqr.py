@@ -404,8 +404,8 @@ def box_qp(H, g, lower, upper, x0, iterations: int):
         trial = jnp.clip(x[None] + candidates[:, None] * step[None], lower, upper)
         values = jax.vmap(objective)(trial)
         best = jnp.argmin(values)
-        improved = values[best] < objective(x)
-        return jnp.where(improved, trial[best], x), i + 1, improved
+        improved = linalg.pick(values, best) < objective(x)
+        return jnp.where(improved, linalg.pick(trial, best), x), i + 1, improved
 
     x, _, _ = jax.lax.while_loop(cond, body, (jnp.clip(x0, lower, upper), jnp.asarray(0),
                                               jnp.asarray(True)))

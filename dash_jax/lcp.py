@@ -105,7 +105,9 @@ def _tie_tolerance(dtype):
 def _lemke(M, q, max_pivots, skip=False):
     """Lemke's method on the tableau [I, -M, -e, q]. Returns (z, status, pivots).
     skip (bool scalar): run no pivot (the caller has a solution); z is then meaningless
-    and the status SOLVED."""
+    and the status SOLVED. Every traced index (pivot row, entering column, basis entry)
+    is applied through `linalg.pick` / `linalg.put`, so the batched solver has no
+    gather or scatter."""
     n = q.shape[0]
     dtype = q.dtype
     tol = _tie_tolerance(dtype)
@@ -114,14 +116,17 @@ def _lemke(M, q, max_pivots, skip=False):
     tableau = jnp.concatenate([eye, -M, -jnp.ones((n, 1), dtype), q[:, None]], axis=1)
     z0, rhs = 2 * n, 2 * n + 1
 
+    def column(T, col):
+        return linalg.pick(T.T, col)
+
     def pivot(T, r, col):
-        row = T[r] / T[r, col]
-        T = T - jnp.outer(T[:, col], row)
-        return T.at[r].set(row)
+        row = linalg.pick(T, r)
+        row = row / linalg.pick(row, col)
+        return linalg.put(T - jnp.outer(column(T, col), row), r, row)
 
     def ratio_row(T, col):
         """Lexicographic minimum ratio test on column col; -1 if unbounded (ray)."""
-        c = T[:, col]
+        c = column(T, col)
         cand = c > tol * scale
         safe = jnp.where(cand, c, 1.0)
 
@@ -133,7 +138,7 @@ def _lemke(M, q, max_pivots, skip=False):
 
         def refine(carry):
             k, cand = carry
-            return k + 1, keep(T[:, k - 1], cand)
+            return k + 1, keep(column(T, k - 1), cand)
 
         def tied(carry):  # a single candidate is final: refining keeps it
             k, cand = carry
@@ -149,7 +154,7 @@ def _lemke(M, q, max_pivots, skip=False):
     # first pivot: z0 enters, the row of the most negative q leaves
     r0 = jnp.argmin(q)
     T0 = pivot(tableau, r0, z0)
-    basis0 = jnp.arange(n).at[r0].set(z0)
+    basis0 = linalg.put(jnp.arange(n), r0, z0)
     entering0 = n + r0  # complement of the leaving w_r0
 
     def cond(state):
@@ -161,9 +166,9 @@ def _lemke(M, q, max_pivots, skip=False):
         r = ratio_row(T, entering)
         ray = r < 0
         r_safe = jnp.maximum(r, 0)
-        leaving = basis[r_safe]
+        leaving = linalg.pick(basis, r_safe)
         T_new = pivot(T, r_safe, entering)
-        basis_new = basis.at[r_safe].set(entering)
+        basis_new = linalg.put(basis, r_safe, entering)
         finished = (~ray) & (leaving == z0)
         next_entering = jnp.where(leaving < n, leaving + n, leaving - n)
         T = jnp.where(ray, T, T_new)
@@ -176,9 +181,11 @@ def _lemke(M, q, max_pivots, skip=False):
     init = (T0, basis0, entering0, jnp.int32(1), trivial,
             jnp.int32(LCPStatus.BUDGET_EXHAUSTED))
     T, basis, _, pivots, done, status = jax.lax.while_loop(cond, body, init)
-    is_z = (basis >= n) & (basis < 2 * n)
-    idx = jnp.where(is_z, basis - n, n)
-    z = jnp.zeros(n + 1, dtype).at[idx].set(jnp.where(is_z, T[:, rhs], 0.0))[:n]
+    # z_i is the right-hand side of the row whose basic variable is z_i (basis entry
+    # n + i), 0 where z_i is not basic: a one-hot sum over the rows (the basis entries
+    # are distinct), not a scatter
+    basic = basis[:, None] == n + jnp.arange(n)[None, :]
+    z = jnp.sum(jnp.where(basic, T[:, rhs][:, None], 0.0), axis=0)
     z = jnp.where(trivial, jnp.zeros(n, dtype), z)
     status = jnp.where(trivial, LCPStatus.SOLVED, status)
     pivots = jnp.where(trivial, 0, pivots)

@@ -14,6 +14,9 @@ under `vmap` like any arithmetic and runs on any backend.
   `cholesky(A)` alone is NaN where A is not positive definite, which the solver's
   regularisation loop uses as its test.
 - `inv(A)` = solve(A, I).
+- `pick(v, i)`, `put(v, i, value)`: v[i] and v.at[i].set(value) for a traced index, as
+  selects, which stay element-wise under `vmap` (a batched index makes a gather or a
+  scatter, which XLA's CPU backend runs as ops of their own).
 
 `solve` and `spd_solve` have a `custom_jvp`: d x = A^-1 (d b - d A x), applied with
 the same factors (`spd_solve`: as a product with A^-1, formed by the same substitutions
@@ -32,6 +35,21 @@ def _as_matrix(b):
     return (b[:, None], True) if b.ndim == 1 else (b, False)
 
 
+def pick(v, i):
+    """v[i] along axis 0 for a traced index i, as a one-hot sum. Under `vmap` an index
+    that is batched makes `v[i]` a gather and `v.at[i].set` a scatter, ops that XLA's
+    CPU backend runs one at a time; this is element-wise arithmetic that it fuses.
+    Exact: the other terms are zeros."""
+    hit = jnp.arange(v.shape[0]) == i
+    return jnp.sum(jnp.where(hit.reshape(hit.shape + (1,) * (v.ndim - 1)), v, 0), axis=0)
+
+
+def put(v, i, value):
+    """v with v[i] = value along axis 0 (traced i), by a select (see `pick`)."""
+    hit = jnp.arange(v.shape[0]) == i
+    return jnp.where(hit.reshape(hit.shape + (1,) * (v.ndim - 1)), value, v)
+
+
 def lu_factor(A):
     """(LU, perm): P A = L U with unit-lower L and upper U packed into LU (n, n), and the
     row order perm (n,) int (P A = A[perm])."""
@@ -42,12 +60,15 @@ def lu_factor(A):
     for k in range(n):
         # pivot: the largest |T[i, k]| among rows i >= k
         p = jnp.argmax(jnp.where(rows >= k, jnp.abs(T[:, k]), -1.0))
-        swap = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
-        T = T[swap]
-        perm = perm[swap]
+        # rows k and p exchanged, and the elimination, by selects: a gather or a scatter
+        # would be an op of its own that XLA does not fuse with the arithmetic
+        T = jnp.where((rows == k)[:, None], pick(T, p)[None, :],
+                      jnp.where((rows == p)[:, None], T[k][None, :], T))
+        perm = jnp.where(rows == k, pick(perm, p), jnp.where(rows == p, perm[k], perm))
         factors = jnp.where(rows > k, T[:, k] / T[k, k], 0.0)
-        T = T - factors[:, None] * jnp.where(rows[None, :] > k, T[k][None, :], 0.0)
-        T = T.at[:, k].set(jnp.where(rows > k, factors, T[:, k]))
+        eliminated = T - factors[:, None] * jnp.where(rows[None, :] > k, T[k][None, :], 0.0)
+        T = jnp.where((rows == k)[None, :], jnp.where(rows > k, factors, T[:, k])[:, None],
+                      eliminated)
     return T, perm
 
 
@@ -108,6 +129,7 @@ def cholesky(A):
     where A is not positive definite."""
     A = jnp.asarray(A)
     n = A.shape[0]
+    rows = jnp.arange(n)
     cols = []
     for j in range(n):
         # column j of L: L[i, j] = (A[i, j] - sum_k<j L[i, k] L[j, k]) / L[j, j]
@@ -115,8 +137,8 @@ def cholesky(A):
         for k in range(j):
             c = c - cols[k] * cols[k][j]
         d = jnp.sqrt(c[j])  # NaN when c[j] < 0: not positive definite
-        col = jnp.where(jnp.arange(n) > j, c / d, 0.0).at[j].set(d)
-        cols.append(col)
+        # selects, not `.at[j].set`: a scatter is an op of its own that XLA does not fuse
+        cols.append(jnp.where(rows > j, c / d, jnp.where(rows == j, d, 0.0)))
     return jnp.stack(cols, axis=1)
 
 
@@ -156,4 +178,5 @@ def _spd_solve_jvp(primals, tangents):
     return x, A_inv @ (db - _symmetric(dA) @ x)
 
 
-__all__ = ["solve", "spd_solve", "inv", "cholesky", "cho_solve", "lu_factor", "lu_solve"]
+__all__ = ["solve", "spd_solve", "inv", "cholesky", "cho_solve", "lu_factor", "lu_solve",
+           "pick", "put"]
