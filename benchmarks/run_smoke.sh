@@ -30,7 +30,7 @@ fi
 lane_a=("mpc_profile.py" "mpc_step.py --dtypes float64" "scenarios.py")
 lane_b=("contact_step.py --dtypes float64" "vs_crocoddyl.py"
         "gait_sweep.py --grid att=20,400 --obstacle" "deploy_loop.py"
-        "montecarlo_scaling.py")
+        "montecarlo_scaling.py" "tick_compare.py")
 # Scripts not smoke-run here, with the reason.
 declare -A skipped=(
     [montecarlo_baseline.py]="its smoke run takes about 4 minutes of CPU; run it by hand"
