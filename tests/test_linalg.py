@@ -83,3 +83,28 @@ def test_vmap_equals_one_at_a_time():
     batched = jax.jit(jax.vmap(linalg.solve))(As, bs)
     for A, b, x in zip(As, bs, batched, strict=True):
         np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
+
+
+def test_pick_and_put_equal_indexing_under_vmap_and_jit():
+    """pick / put are v[i] and v.at[i].set(value), exactly, for batched indices (the
+    case they exist for), matrices and integer vectors, with inf and NaN in the rows
+    not picked."""
+    rng = _rng()
+    V = rng.normal(size=(6, 5, 3))
+    V[:, 1, 0] = np.inf
+    V[:, 2, 2] = np.nan
+    idx = np.array([0, 3, 4, 0, 3, 4])
+    picked = jax.jit(jax.vmap(linalg.pick))(V, idx)
+    np.testing.assert_array_equal(picked, V[np.arange(6), idx])
+    values = rng.normal(size=(6, 3))
+    put = jax.jit(jax.vmap(linalg.put))(V, idx, values)
+    expected = V.copy()
+    expected[np.arange(6), idx] = values
+    np.testing.assert_array_equal(put, expected)
+    basis = np.tile(np.arange(8), (6, 1))
+    rows = np.array([7, 0, 5, 2, 2, 1])
+    np.testing.assert_array_equal(jax.vmap(linalg.pick)(basis, rows), rows)
+    assert jax.vmap(linalg.pick)(basis, rows).dtype == basis.dtype
+    np.testing.assert_array_equal(jax.vmap(linalg.put)(basis, rows, 20 + rows),
+                                  np.where(np.arange(8) == rows[:, None], 20 + rows[:, None],
+                                           basis))
