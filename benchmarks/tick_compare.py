@@ -116,14 +116,14 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.smoke:
         args.scenarios, args.ticks, args.rounds = ["hop"], 3, 2
-    folder = tempfile.mkdtemp(prefix="dash_tick_base_")
-    full = export_base(args.base, folder)
-    sys.path.insert(0, folder)
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, check=True,
                           capture_output=True, text=True).stdout.strip()
     dirty = bool(subprocess.run(["git", "status", "--porcelain", "dash_jax"], cwd=ROOT,
                                 check=True, capture_output=True, text=True).stdout.strip())
-    results = {sc: compare(sc, args.ticks, args.rounds) for sc in args.scenarios}
+    with tempfile.TemporaryDirectory(prefix="dash_tick_base_") as folder:
+        full = export_base(args.base, folder)
+        sys.path.insert(0, folder)
+        results = {sc: compare(sc, args.ticks, args.rounds) for sc in args.scenarios}
     write("tick_compare", {"base": full, "this": head, "this_has_uncommitted_changes": dirty,
                            "ticks": args.ticks, "rounds": args.rounds,
                            "scenarios": results}, args)
