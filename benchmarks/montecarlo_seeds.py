@@ -1,8 +1,10 @@
-"""Chosen seeds of an earlier Monte Carlo report under two controllers, seed by seed.
+"""Seeds of the Monte Carlo harness under two controllers, seed by seed.
 
     python benchmarks/montecarlo_seeds.py hop \
         --report benchmarks/results/montecarlo_reports/models_gpu/hop_mass1.json.gz \
         --pick crashed:16:48 succeeded:8:24 --mpc-a vane_margin=1.0 --mpc-b vane_margin=0.8
+    python benchmarks/montecarlo_seeds.py hop --trials 1000 --batch 500 \
+        --mpc-b iterations=1                                  # GPU: seeds 0 to 999
     python benchmarks/montecarlo_seeds.py hop --report ... --smoke
 
 A thousand-trial run on a GPU finds where a controller fails; a CPU can then rerun a
@@ -15,6 +17,10 @@ for. A trial rerun on another machine may end otherwise (the closed loop turns r
 into another trajectory), so both arms run here. Writes
 benchmarks/results/montecarlo_seeds_<scenario>_<tag>_<backend>.json: the seeds, each
 arm's options, rates, failed checks and per-seed outcomes, and the paired comparison.
+
+Without a report, `--trials N` (and `--first-seed`) runs the seeds first .. first + N - 1
+of the default distributions under both arms: the paired comparison of two controllers
+over the distribution itself, in batches of `--batch` (a GPU run).
 """
 
 import argparse
@@ -58,26 +64,46 @@ def pick(report: dict, specs) -> list[int]:
     return seeds
 
 
+def progress(scenario: str, label: str):
+    def report(done, total, rep):
+        print(f"{scenario} {label}: {done}/{total} trials, success "
+              f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
+              f"{rep['wall_s']:.0f} s", flush=True)
+
+    return report
+
+
 def main(argv=None):
     parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     parser.add_argument("scenario", choices=sorted(scenarios.SCENARIOS))
-    parser.add_argument("--report", required=True, help="a montecarlo report (.json[.gz])")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--report", help="a montecarlo report (.json[.gz]) to --pick from")
+    source.add_argument("--trials", type=int, help="seeds first-seed .. + trials - 1")
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--batch", type=int, default=None, help="trials per batch")
     parser.add_argument("--pick", nargs="+", default=["crashed:0:16", "succeeded:0:8"])
     parser.add_argument("--mpc-a", nargs="*", default=[], metavar="FIELD=VALUE")
     parser.add_argument("--mpc-b", nargs="*", default=[], metavar="FIELD=VALUE")
     parser.add_argument("--tag", default=None, help="file name tag (default from --mpc-b)")
     args = parser.parse_args(argv)
-    seeds = pick(load_report(args.report), args.pick)[:2 if args.smoke else None]
+    if args.report is not None:
+        seeds = pick(load_report(args.report), args.pick)
+    else:
+        if args.trials < 1:
+            raise SystemExit(f"--trials must be >= 1, got {args.trials}")
+        seeds = list(range(args.first_seed, args.first_seed + args.trials))
+    seeds = seeds[:2 if args.smoke else None]
     duration = 0.3 if args.smoke else None
     arms = {"a": mpc_overrides(args.mpc_a), "b": mpc_overrides(args.mpc_b)}
     tag = args.tag or "_".join(f"{k}{v}" for k, v in arms["b"].items()) or "default"
-    out = {"scenario": args.scenario, "report": args.report, "pick": args.pick,
-           "seeds": seeds, "arms": {}}
+    out = {"scenario": args.scenario, "report": args.report,
+           "pick": args.pick if args.report else None, "seeds": seeds, "arms": {}}
     args.out = output_dir(args)
     reps = []
     for label, opts in arms.items():
         rep = montecarlo.run(args.scenario, len(seeds), duration=duration,
-                             controller=montecarlo.harness_controller(**opts), seeds=seeds)
+                             controller=montecarlo.harness_controller(**opts), seeds=seeds,
+                             batch=args.batch, progress=progress(args.scenario, label))
         reps.append(rep)
         out["arms"][label] = {
             "mpc_options": opts, **{k: rep[k] for k in (
