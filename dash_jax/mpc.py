@@ -151,7 +151,9 @@ class MPCConfig:
     largest saving the hover start offered over 200 ticks of that hop, while at the
     traverse runaway (`Controller.solve`) a better start saved about 3000 (same state,
     same weights: 5760 against 2806 with 2 iterations). Relative margins (10 %,
-    20 %) were tried and judged by the Monte Carlo harness: they undid the gain;
+    20 %) were tried and judged by the Monte Carlo harness: they undid the gain. 150
+    by default, with the vane margin (see vane_margin: at 50 the margined plans took
+    the hover start's flight on the traverse's approach and kept it);
     thrust_gain_rate: the step of the online thrust gain estimate (`estimation`; 0: off,
     the model's thrust as identified), thrust_gain_limits (k_min, k_max) its range.
     Off by default: the estimate is right (a fly run with a 10 % heavier robot settles at
@@ -185,29 +187,38 @@ class MPCConfig:
     (the servos' slew, the rotors' lag under the vanes' thrust-proportional force,
     latency; the vanes are at their stops at 5 % of a hop's plant steps and 24 % of a
     traverse's), so a plan that needs a moment asks for it with more angle or more
-    thrust. Off by default (1): 0.8 wins the Monte Carlo below but makes the ideal-loop
-    traverse, the README's first command, fly its approach instead of hopping it (the
-    suite's shortened traverse in `tests/test_sim.py` asserts those hops), and one
-    controller must hop wherever contact is feasible. The measure: 1000 trials per
-    scenario on one NVIDIA H100, default distributions, margin 1
+    thrust. 0.8 by default, together with a cold_start_margin of 150 (at 50 the margin
+    made the ideal-loop traverse, the README's first command, fly its approach to the
+    strip instead of hopping it, 0 hops before it; at 150 it hops 9 times before the
+    strip and 11 after and passes every check, the speed windows too, 0.054 m/s). The
+    two together against the previous defaults (margin 1, cold_start_margin 50), the
+    same seeds of the default distributions on this 2-core CPU, successes / crashes:
+    hop 23 / 4 against 8 / 11 of 48, traverse 10 / 10 against 3 / 17 of 48, fly 20 / 0
+    against 22 / 0 of 24; seed by seed 25 trials succeed with the new defaults alone and
+    5 with the old alone (exact sign test p = 0.0003), 4 crash with the new alone and 18
+    with the old alone (p = 0.004)
+    (`benchmarks/results/montecarlo_seeds_{hop,traverse}_vm08_csm150{,_from24}_cpu.json`,
+    `montecarlo_seeds_fly_vm08_csm150_cpu.json`, made by `python
+    benchmarks/montecarlo_seeds.py hop --trials 24 [--first-seed 24] --mpc-b
+    vane_margin=0.8 cold_start_margin=150.0 --tag vm08_csm150[_from24]`; arm "a" there
+    is the previous default, which this docstring then described). Before it, at 1000
+    trials per scenario on one NVIDIA H100, default distributions, margin 1
     (`benchmarks/results/montecarlo_models_lcp_gpu.json`, arm "mass x1"): hop 25.8 %
     successes / 17.7 % crashes, traverse 3.6 / 37.7, fly 78.5 / 0, with hop's success
     rising from 10 % to 45 % from the lowest to the highest sixth of the drawn vane
-    effectiveness (0.85 to 1.15) and its crashes falling from 26 % to 12 %. With the
-    margin, on this 2-core CPU, seeds 0 to 23 of the default distributions, successes /
-    crashes: hop 10 / 3 against 4 / 4, traverse 6 / 5 against 1 / 8, fly 22 / 0 against
-    22 / 0; over the three, 13 seeds succeed with the margin alone and 2 without it
-    alone (exact sign test p = 0.007)
+    effectiveness (0.85 to 1.15) and its crashes falling from 26 % to 12 %. The margin
+    alone (cold_start_margin 50), seeds 0 to 23, successes / crashes: hop 10 / 3
+    against 4 / 4, traverse 6 / 5 against 1 / 8, fly 22 / 0 against 22 / 0
     (`benchmarks/results/montecarlo_lcp_vane_margin0.8_cpu.json`, its "paired").
     Rerunning 48 seeds of the GPU run's hop (32 that crashed, 16 that succeeded;
     `benchmarks/results/montecarlo_seeds_hop_vane_margin0.8_cpu.json`, made by
     `benchmarks/montecarlo_seeds.py`) both ways: 16 / 7 against 10 / 20 (crashes: 16
-    seeds without the margin alone, 3 with it alone, p = 0.004). The price: in the ideal
-    loop the traverse flies its approach to the strip instead of hopping it (0 hops
-    before it, 311 N s of injected effort against 227;
-    `benchmarks/results/scenarios_lcp_vane_margin0.8_cpu.json`), and under the default
-    distributions 6 of 24 traverse trials hop fewer than 3 times before the strip
-    against 2. A margin of 0.9 kept the ideal traverse hopping (5 hops before) but gave
+    seeds without the margin alone, 3 with it alone, p = 0.004). With the margin alone
+    the ideal traverse flew its approach (311 N s of injected effort against 227;
+    `benchmarks/results/scenarios_lcp_vane_margin0.8_cpu.json`) and 6 of 24 traverse
+    trials hopped fewer than 3 times before the strip against 2; with cold_start_margin
+    150 as well, 5 of 48 against 9 of 48 for the previous defaults. A margin of 0.9
+    (cold_start_margin 50) kept the ideal traverse hopping (5 hops before) but gave
     traverse 1 / 6 on seeds 0 to 23 (throwaway run). Tried and not the lever (hop, the
     same 48 seeds, throwaway runs): a stiffer attitude loop alone (its K_R and K_w times
     1.25, which is what the margin does to the inner loop if given to it) 9 / 18 against
@@ -231,13 +242,13 @@ class MPCConfig:
     compensate_delay: bool = True
     actuation_latency: float = 0.0
     cold_starts: tuple = (1.0,)
-    cold_start_margin: float = 50.0
+    cold_start_margin: float = 150.0
     thrust_gain_rate: float = 0.0
     thrust_gain_limits: tuple = (0.8, 1.25)
     return_time: float = 0.0
     return_speed: float = 0.3
     state_filter: tuple = (0.0, 0.0, 0.0, 0.0)
-    vane_margin: float = 1.0
+    vane_margin: float = 0.8
 
     def __post_init__(self):
         def need(ok, name, rule):
