@@ -442,7 +442,8 @@ def test_vane_margin_plans_with_weaker_vanes(params):
     horizon, one start, a tilted and turning state, 20 ms of latency to predict over).
     The tick's time is a Python float, fixed at trace time: the state is fresh (the
     freshness check once read `~True`, -2, as stale)."""
-    config = mpc.MPCConfig(horizon=6, cold_starts=(), actuation_latency=0.02)
+    config = mpc.MPCConfig(horizon=6, cold_starts=(), actuation_latency=0.02,
+                           vane_margin=1.0)
     task = _hover_task(params)
     weak = dataclasses.replace(task, params=dataclasses.replace(params, c4=params.c4 * 0.8))
     margined = mpc.Controller(dataclasses.replace(config, vane_margin=0.8))
