@@ -200,8 +200,8 @@ class MPCConfig:
     (`benchmarks/results/montecarlo_seeds_{hop,traverse}_vm08_csm150{,_from24}_cpu.json`,
     `montecarlo_seeds_fly_vm08_csm150_cpu.json`, made by `python
     benchmarks/montecarlo_seeds.py hop --trials 24 [--first-seed 24] --mpc-b
-    vane_margin=0.8 cold_start_margin=150.0 --tag vm08_csm150[_from24]`; arm "a" there
-    is the previous default, which this docstring then described). Before it, at 1000
+    vane_margin=0.8 cold_start_margin=150.0 --tag vm08_csm150[_from24]`, run before
+    this change: arm "a" there is the previous default). Before it, at 1000
     trials per scenario on one NVIDIA H100, default distributions, margin 1
     (`benchmarks/results/montecarlo_models_lcp_gpu.json`, arm "mass x1"): hop 25.8 %
     successes / 17.7 % crashes, traverse 3.6 / 37.7, fly 78.5 / 0, with hop's success
