@@ -217,7 +217,10 @@ class MPCConfig:
     the ideal traverse flew its approach (311 N s of injected effort against 227;
     `benchmarks/results/scenarios_lcp_vane_margin0.8_cpu.json`) and 6 of 24 traverse
     trials hopped fewer than 3 times before the strip against 2; with cold_start_margin
-    150 as well, 5 of 48 against 9 of 48 for the previous defaults. A margin of 0.9
+    150 as well, 5 of 48 against 9 of 48 for the previous defaults. The hysteresis of 150
+    alone (margin 1), seeds 0 to 23: hop 4 / 7, traverse 1 / 12 against 12 / 4 and 7 / 5
+    for both (`benchmarks/results/montecarlo_seeds_{hop,traverse}_vm1_csm150_cpu.json`):
+    no better than the previous default. A margin of 0.9
     (cold_start_margin 50) kept the ideal traverse hopping (5 hops before) but gave
     traverse 1 / 6 on seeds 0 to 23 (throwaway run). Tried and not the lever (hop, the
     same 48 seeds, throwaway runs): a stiffer attitude loop alone (its K_R and K_w times
