@@ -58,6 +58,17 @@ def mpc_overrides(items) -> dict:
     return out
 
 
+def progress_printer(label: str, unit: str = "trials"):
+    """A `montecarlo.run` progress callback that prints the label, the trials done and
+    the running success and crash rates after every batch."""
+
+    def progress(done, total, rep):
+        print(f"{label}: {done}/{total} {unit}, success {rep['success_rate']:.3f}, "
+              f"crashes {rep['crash_rate']:.3f}, {rep['wall_s']:.0f} s", flush=True)
+
+    return progress
+
+
 def factor_split(rep):
     """{factor: (success in its lowest third, in its highest third)}, most split first."""
     out = {}
@@ -142,14 +153,9 @@ def main(argv=None):
            "scenarios": earlier_scenarios(args, label, trials)}
     for name in args.scenarios:
         duration = 0.3 if args.smoke else None
-
-        def progress(done, total, rep, name=name):
-            print(f"{name}: {done}/{total} trials, success {rep['success_rate']:.3f}, "
-                  f"crashes {rep['crash_rate']:.3f}, {rep['wall_s']:.0f} s", flush=True)
-
         rep = montecarlo.run(name, trials, args.first_seed, duration, config, controller,
                              batch=args.batch, out_dir=os.path.join(reports, label),
-                             progress=progress)
+                             progress=progress_printer(name))
         out["scenarios"][name] = {
             **summary(rep), "success_low_vs_high_third_of_each_factor": factor_split(rep)}
         write(f"montecarlo_{label}", out, args)

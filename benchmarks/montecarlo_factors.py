@@ -30,7 +30,7 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
-from montecarlo_baseline import KINDS, summary  # noqa: E402
+from montecarlo_baseline import KINDS, progress_printer, summary  # noqa: E402
 
 from dash_jax import montecarlo  # noqa: E402
 from dash_jax import task as task_lib  # noqa: E402
@@ -81,14 +81,10 @@ def main(argv=None):
         out["scenarios"][name] = {text: {} for text in settings}
         variants = [task_lib.Weights.tuned(**knobs) for knobs in settings.values()]
         for arm in args.arms:
-            def progress(done, total, rep, arm=arm):
-                print(f"{name} {arm}: {done}/{total} runs, success "
-                      f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
-                      f"{rep['wall_s']:.0f} s", flush=True)
-
             rep = montecarlo.run(name, trials, 0, duration, config, controller,
                                  montecarlo.factor_arms(dist)[arm], args.batch,
-                                 progress=progress, runner=runner,
+                                 progress=progress_printer(f"{name} {arm}", "runs"),
+                                 runner=runner,
                                  weights=variants if len(variants) > 1 else None)
             parts = montecarlo.split_variants(rep, len(variants))
             for text, part in zip(settings, parts, strict=True):

@@ -35,7 +35,7 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
-from montecarlo_baseline import factor_split, summary  # noqa: E402
+from montecarlo_baseline import factor_split, progress_printer, summary  # noqa: E402
 
 from dash_jax import DashParams, montecarlo  # noqa: E402
 
@@ -102,15 +102,10 @@ def main(argv=None):
         for scale in args.mass_scales:
             label = f"mass x{scale:g}"
 
-            def progress(done, total, rep, label=label, name=name):
-                print(f"{name} {label}: {done}/{total} trials, success "
-                      f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
-                      f"{rep['wall_s']:.0f} s", flush=True)
-
             rep = montecarlo.run(
                 name, trials, args.first_seed, duration, config, controller,
                 batch=args.batch, params=planning_model(scale), plant_params=nominal,
-                runner=runner, progress=progress,
+                runner=runner, progress=progress_printer(f"{name} {label}"),
                 out_dir=os.path.join(reports, f"models_{name}_mass{scale:g}"))
             reps.append(rep)
             entry[label] = {**summary(rep),

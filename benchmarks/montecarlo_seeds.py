@@ -35,7 +35,7 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
-from montecarlo_baseline import mpc_overrides  # noqa: E402
+from montecarlo_baseline import mpc_overrides, progress_printer  # noqa: E402
 
 from dash_jax import montecarlo, scenarios  # noqa: E402
 
@@ -64,15 +64,6 @@ def pick(report: dict, specs) -> list[int]:
     return seeds
 
 
-def progress(scenario: str, label: str):
-    def report(done, total, rep):
-        print(f"{scenario} {label}: {done}/{total} trials, success "
-              f"{rep['success_rate']:.3f}, crashes {rep['crash_rate']:.3f}, "
-              f"{rep['wall_s']:.0f} s", flush=True)
-
-    return report
-
-
 def main(argv=None):
     parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     parser.add_argument("scenario", choices=sorted(scenarios.SCENARIOS))
@@ -87,6 +78,8 @@ def main(argv=None):
     parser.add_argument("--tag", default=None, help="file name tag (default from --mpc-b)")
     args = parser.parse_args(argv)
     if args.report is not None:
+        if args.first_seed:
+            raise SystemExit("--first-seed goes with --trials; --report picks its seeds")
         seeds = pick(load_report(args.report), args.pick)
     else:
         if args.trials < 1:
@@ -103,7 +96,8 @@ def main(argv=None):
     for label, opts in arms.items():
         rep = montecarlo.run(args.scenario, len(seeds), duration=duration,
                              controller=montecarlo.harness_controller(**opts), seeds=seeds,
-                             batch=args.batch, progress=progress(args.scenario, label))
+                             batch=args.batch,
+                             progress=progress_printer(f"{args.scenario} {label}"))
         reps.append(rep)
         out["arms"][label] = {
             "mpc_options": opts, **{k: rep[k] for k in (
