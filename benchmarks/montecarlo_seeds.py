@@ -76,6 +76,8 @@ def main(argv=None):
     parser.add_argument("--mpc-a", nargs="*", default=[], metavar="FIELD=VALUE")
     parser.add_argument("--mpc-b", nargs="*", default=[], metavar="FIELD=VALUE")
     parser.add_argument("--tag", default=None, help="file name tag (default from --mpc-b)")
+    parser.add_argument("--save-reports", action="store_true",
+                        help="also write each arm's per-trial report, gzipped, to --out")
     args = parser.parse_args(argv)
     if args.report is not None:
         if args.first_seed:
@@ -104,6 +106,11 @@ def main(argv=None):
                 "trials", "success_rate", "crash_rate", "failed_checks", "wall_s", "device")},
             "outcomes": {r["seed"]: {"success": r["success"], "crashed": r["crashed"]}
                          for r in rep["results"]}}
+        if args.save_reports:
+            os.makedirs(args.out, exist_ok=True)
+            path = os.path.join(args.out, f"montecarlo_seeds_{args.scenario}_{tag}_{label}.json.gz")
+            with gzip.open(path, "wt") as f:
+                json.dump(rep, f)
         print(f"{args.scenario} {label} {opts}: success {rep['success_rate']:.3f}, "
               f"crashes {rep['crash_rate']:.3f}", flush=True)
     out["paired"] = montecarlo.paired(*reps)
