@@ -226,7 +226,17 @@ class MPCConfig:
     same 48 seeds, throwaway runs): a stiffer attitude loop alone (its K_R and K_w times
     1.25, which is what the margin does to the inner loop if given to it) 9 / 18 against
     10 / 20; a lower vane-angle weight (R 0.3 instead of 1) 4 / 7 against 7 / 8 on 24
-    others.
+    others;
+    thrust_floor [N]: the plans' thrust is at least this (`plan_bounds`; 0: the motors'
+    own T_min, 2.46 N), so the vanes, whose moment is proportional to the thrust, keep
+    some authority in every flight phase. Why: a hop trial that tipped over (seed 15 of
+    the default distributions: a robot 10 % short of its model's thrust-to-weight,
+    started tilted 4.7 degrees) righted its start tilt at 44 N, then planned 3 to 10 N
+    for the descent, where the vanes, at their stops, could not brake the rotation: it
+    landed 0.16 rad tilted, the rigid leg kicked it sideways, and with the vanes at
+    their stops at 5 to 28 N of thrust it never came upright; with a floor of 8 N the
+    same trial hops on, never past 0.1 rad. Off by default (measured in the README's
+    robustness section).
     """
 
     horizon: int = 20
@@ -252,6 +262,7 @@ class MPCConfig:
     return_speed: float = 0.3
     state_filter: tuple = (0.0, 0.0, 0.0, 0.0)
     vane_margin: float = 0.8
+    thrust_floor: float = 0.0
 
     def __post_init__(self):
         def need(ok, name, rule):
@@ -269,7 +280,7 @@ class MPCConfig:
                  "a finite positive number")
         for name in ("tolerance", "keep_out_margin", "violation_tolerance",
                      "fallback_descent", "actuation_latency", "cold_start_margin",
-                     "return_time", "return_speed"):
+                     "return_time", "return_speed", "thrust_floor"):
             value = getattr(self, name)
             need(isinstance(value, (int, float)) and np.isfinite(value) and value >= 0, name,
                  "a finite number >= 0")
@@ -631,7 +642,7 @@ class Controller:
         to 0.34 m/s (1295). With 2 iterations, one tick earlier, the hover start found a
         flight plan that pitches back (2189; the closed loop logged 4457, with that run's
         own weights). The closed-loop effect is in `MPCConfig`'s docstring."""
-        lower, upper = actuation.control_bounds(data.task.params, x.dtype)
+        lower, upper = self.plan_bounds(data.task.params, x.dtype)
         U_warm = jnp.clip(_shift(cs.U), lower, upper)
         multipliers = _shift(cs.multipliers)
         config = self.config.ilqr_config()
@@ -647,6 +658,13 @@ class Controller:
             multipliers=multipliers))(jnp.stack([U_warm] + cold))
         best = self.best_start(sols)
         return jax.tree.map(lambda a: a[best], sols)
+
+    def plan_bounds(self, params: DashParams, dtype=float):
+        """(lower (5,), upper (5,)) of the plans' controls: `actuation.control_bounds`
+        with the thrust at least `MPCConfig.thrust_floor`."""
+        lower, upper = actuation.control_bounds(params, dtype)
+        floor = jnp.minimum(jnp.asarray(self.config.thrust_floor, dtype), upper[0])
+        return lower.at[0].set(jnp.maximum(lower[0], floor)), upper
 
     def best_start(self, sols: ilqr.ILQRSolution):
         """Index of the solution to keep among those of several starts (leading axis, the

@@ -464,6 +464,36 @@ def test_vane_margin_plans_with_weaker_vanes(params):
     assert int(a[2].status) == ControlStatus.OK
 
 
+def test_thrust_floor_bounds_the_plans_thrust(params):
+    """`thrust_floor` F: the plans' thrust bound is max(T_min, min(F, T_max)) and the
+    vanes' bounds are unchanged; above its hover target and rising, the unfloored plan
+    asks for less thrust than F at some knot, the floored plan and its command for at
+    least F at every knot (short horizon, one start). A negative floor is refused."""
+    lower0, upper0 = actuation.control_bounds(params)
+    for floor, want in ((0.0, float(params.thrust_min)), (6.0, 6.0),
+                        (1e3, float(params.thrust_max))):
+        c = mpc.Controller(mpc.MPCConfig(thrust_floor=floor))
+        lower, upper = c.plan_bounds(params)
+        assert float(lower[0]) == pytest.approx(want)
+        np.testing.assert_array_equal(np.asarray(lower[1:]), np.asarray(lower0[1:]))
+        np.testing.assert_array_equal(np.asarray(upper), np.asarray(upper0))
+    with pytest.raises(ValueError, match="thrust_floor"):
+        mpc.MPCConfig(thrust_floor=-1.0)
+    config = mpc.MPCConfig(horizon=6, cold_starts=())
+    task = _hover_task(params)
+    x = state.make_state((0.0, 0.0, 1.8), quat.from_axis_angle(jnp.array([1.0, 0, 0]), 0.02),
+                         0.0, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 0.0)
+    floored = mpc.Controller(dataclasses.replace(config, thrust_floor=8.0))
+    plain = mpc.Controller(config)
+    tick = jax.jit(lambda c, cs: c.step(task, x, 0.0, cs), static_argnums=0)
+    cmd_f, _, info_f = tick(floored, floored.init(task, x))
+    _, _, info_p = tick(plain, plain.init(task, x))
+    assert float(np.min(np.asarray(info_p.U[:, 0]))) < 8.0 - 1.0
+    assert float(np.min(np.asarray(info_f.U[:, 0]))) >= 8.0 - 1e-9
+    assert float(cmd_f.thrust) >= 8.0 - 1e-9
+    assert int(info_f.status) == ControlStatus.OK
+
+
 def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
     """With `cold_starts`, the tick's solution is the cheapest of the warm start's
     (its cost discounted by the margin) and each cold start's solution, each equal to
