@@ -3,13 +3,15 @@
     python benchmarks/scenarios.py                 # hop, hover, fly, traverse, compare
     python benchmarks/scenarios.py --plant mujoco  # the same on MuJoCo (C)
     python benchmarks/scenarios.py --smoke         # 0.3 s of each, JSON to a temp folder
+    python benchmarks/scenarios.py --mpc thrust_floor=6.0  # MPCConfig() but that field
 
-Writes benchmarks/results/scenarios_<plant>_<backend>.json: for each scenario its summary
-(`metrics.summarize`, plus `metrics.passage` for traverse) and its acceptance checks
-(`scenarios.check`), and the compare figure, hop over hover injected effort over the same
-10 s (the paper's 26.78 %). One controller (`MPCConfig()`) and one compiled closed-loop
-tick serve every scenario, as in the CLI; float64, plant steps of 5 ms (MuJoCo and MJX
-integrate them at 1 ms), attitude loop on, ideal loop otherwise.
+Writes benchmarks/results/scenarios_<plant>[_<field><value>...]_<backend>.json: for each
+scenario its summary (`metrics.summarize`, plus `metrics.passage` for traverse) and its
+acceptance checks (`scenarios.check`), and the compare figure, hop over hover injected
+effort over the same 10 s (the paper's 26.78 %). One controller (`MPCConfig()`, with
+--mpc's fields) and one compiled closed-loop tick serve every scenario, as in the CLI;
+float64, plant steps of 5 ms (MuJoCo and MJX integrate them at 1 ms), attitude loop on,
+ideal loop otherwise.
 """
 
 import argparse
@@ -23,6 +25,7 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, write  # noqa: E402
+from montecarlo_baseline import mpc_overrides  # noqa: E402
 
 from dash_jax import DashParams, mpc, plants, scenarios, sim  # noqa: E402
 
@@ -37,14 +40,19 @@ def main(argv=None):
     parser.add_argument("--plant", choices=sorted(KINDS), default="lcp")
     parser.add_argument("--only", nargs="+", default=list(DURATIONS),
                         help="scenarios to run (compare needs hop and hover)")
+    parser.add_argument("--mpc", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="MPCConfig fields other than the default (Python literals); "
+                             "the file name gains _<field><value>")
     args = parser.parse_args(argv)
+    extra = mpc_overrides(args.mpc)
     params = DashParams.default().validate()
-    controller = mpc.Controller(mpc.MPCConfig())
+    controller = mpc.Controller(mpc.MPCConfig(**extra))
     config = sim.SimConfig(plant_kind=KINDS[args.plant]())
     tick = (jax.jit(sim.make_tick(controller, config)) if config.plant_kind.jittable
             else sim.make_host_tick(controller, config))
     out = {"mpc_config": {"horizon": controller.config.horizon, "dt": controller.config.dt,
                           "iterations": controller.config.iterations},
+           "mpc_overrides": extra,
            "plant": args.plant, "plant_dt": config.plant_dt, "scenarios": {}}
     for name in args.only:
         duration = 0.3 if args.smoke else DURATIONS[name]
@@ -64,7 +72,7 @@ def main(argv=None):
         ratio = hop["injected_effort_Ns"] / hover["injected_effort_Ns"]
         out["compare"] = {"duration_s": hop["duration_s"], "ratio": ratio,
                           "paper_ratio": PAPER_RATIO, "passed": ratio <= PAPER_RATIO}
-    write(f"scenarios_{args.plant}", out, args)
+    write(f"scenarios_{args.plant}" + "".join(f"_{k}{v}" for k, v in extra.items()), out, args)
 
 
 if __name__ == "__main__":
