@@ -235,8 +235,16 @@ class MPCConfig:
     for the descent, where the vanes, at their stops, could not brake the rotation: it
     landed 0.16 rad tilted, the rigid leg kicked it sideways, and with the vanes at
     their stops at 5 to 28 N of thrust it never came upright; with a floor of 8 N the
-    same trial hops on, never past 0.1 rad. Off by default (measured in the README's
-    robustness section).
+    same trial hops on, never past 0.1 rad. Off by default: at 6 N against the default,
+    same seeds of the default distributions on a 2-core CPU, successes / crashes hop
+    28 / 2 against 23 / 4 of 48, traverse 13 / 9 against 10 / 10 of 48, fly 22 / 0
+    against 20 / 0 of 24; seed by seed 20 trials succeed with the floor alone and 10
+    without it alone (exact sign test p = 0.10), crashes 7 against 10 (p = 0.63)
+    (`benchmarks/results/montecarlo_seeds_{hop,traverse}_tf6{,_from24}_cpu.json`,
+    `montecarlo_seeds_fly_tf6_cpu.json`); but ideal-loop hopping in place then injects
+    26.2 % of the hovering effort against 15.1 % (the paper's 26.78 % is the limit;
+    `scenarios_lcp_thrust_floor6.0_cpu.json`). Floors of 8 N and 4 N, hop seeds 0 to
+    23: 15 / 1 and 10 / 0 against 12 / 4 (`montecarlo_seeds_hop_tf8_vs_tf4_cpu.json`).
     """
 
     horizon: int = 20
