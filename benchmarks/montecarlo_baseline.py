@@ -58,6 +58,11 @@ def mpc_overrides(items) -> dict:
     return out
 
 
+def overrides_suffix(overrides: dict) -> str:
+    """The file-name part of `mpc_overrides`' fields: "_<field><value>" each, in order."""
+    return "".join(f"_{k}{v}" for k, v in overrides.items())
+
+
 def progress_printer(label: str, unit: str = "trials"):
     """A `montecarlo.run` progress callback that prints the label, the trials done and
     the running success and crash rates after every batch."""
@@ -144,8 +149,7 @@ def main(argv=None):
         "" if args.iterations is None else f"_it{args.iterations}") + (
         "" if args.cold_starts is None
         else "_cold" + "_".join(f"{f:g}" for f in args.cold_starts)) + (
-        f"_from{args.first_seed}" if args.first_seed else "") + "".join(
-        f"_{k}{v}" for k, v in extra.items())
+        f"_from{args.first_seed}" if args.first_seed else "") + overrides_suffix(extra)
     args.out = output_dir(args)  # one folder for every write below, smoke runs included
     reports = args.reports or os.path.join(args.out, "montecarlo_reports")
     out = {"plant": args.plant, "trials": trials, "controller": args.controller,

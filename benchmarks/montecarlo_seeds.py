@@ -35,7 +35,7 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
-from montecarlo_baseline import mpc_overrides, progress_printer  # noqa: E402
+from montecarlo_baseline import mpc_overrides, overrides_suffix, progress_printer  # noqa: E402
 
 from dash_jax import montecarlo, scenarios  # noqa: E402
 
@@ -90,7 +90,7 @@ def main(argv=None):
     seeds = seeds[:2 if args.smoke else None]
     duration = 0.3 if args.smoke else None
     arms = {"a": mpc_overrides(args.mpc_a), "b": mpc_overrides(args.mpc_b)}
-    tag = args.tag or "_".join(f"{k}{v}" for k, v in arms["b"].items()) or "default"
+    tag = args.tag or overrides_suffix(arms["b"])[1:] or "default"
     out = {"scenario": args.scenario, "report": args.report,
            "pick": args.pick if args.report else None, "seeds": seeds, "arms": {}}
     args.out = output_dir(args)

@@ -25,7 +25,7 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, write  # noqa: E402
-from montecarlo_baseline import mpc_overrides  # noqa: E402
+from montecarlo_baseline import mpc_overrides, overrides_suffix  # noqa: E402
 
 from dash_jax import DashParams, mpc, plants, scenarios, sim  # noqa: E402
 
@@ -72,7 +72,7 @@ def main(argv=None):
         ratio = hop["injected_effort_Ns"] / hover["injected_effort_Ns"]
         out["compare"] = {"duration_s": hop["duration_s"], "ratio": ratio,
                           "paper_ratio": PAPER_RATIO, "passed": ratio <= PAPER_RATIO}
-    write(f"scenarios_{args.plant}" + "".join(f"_{k}{v}" for k, v in extra.items()), out, args)
+    write(f"scenarios_{args.plant}" + overrides_suffix(extra), out, args)
 
 
 if __name__ == "__main__":
