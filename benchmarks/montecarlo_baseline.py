@@ -26,6 +26,7 @@ file in the same folder when that file has the same plant, controller and trial 
 
 import argparse
 import ast
+import gzip
 import json
 import os
 import sys
@@ -61,6 +62,15 @@ def mpc_overrides(items) -> dict:
 def overrides_suffix(overrides: dict) -> str:
     """The file-name part of `mpc_overrides`' fields: "_<field><value>" each, in order."""
     return "".join(f"_{k}{v}" for k, v in overrides.items())
+
+
+def save_report(rep: dict, folder: str, name: str) -> str:
+    """Write a `montecarlo.run` report, gzipped, to folder/name.json.gz; returns the path."""
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, f"{name}.json.gz")
+    with gzip.open(path, "wt") as f:
+        json.dump(rep, f)
+    return path
 
 
 def progress_printer(label: str, unit: str = "trials"):

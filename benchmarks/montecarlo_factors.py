@@ -17,7 +17,8 @@ traced, so one compiled batch holds them side by side; "default" is
 `Weights.default()`). Writes
 benchmarks/results/montecarlo_factors_<plant>_<backend>.json (--tag: a suffix),
 rewritten after every arm: per scenario, setting and arm the success and crash rates
-with 95 % intervals, the failed checks, the crash reasons and the wall time.
+with 95 % intervals, the failed checks, the crash reasons and the wall time
+(--save-reports: also each arm's per-trial report, gzipped, beside it).
 """
 
 import argparse
@@ -30,7 +31,7 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
-from montecarlo_baseline import KINDS, progress_printer, summary  # noqa: E402
+from montecarlo_baseline import KINDS, progress_printer, save_report, summary  # noqa: E402
 
 from dash_jax import montecarlo  # noqa: E402
 from dash_jax import task as task_lib  # noqa: E402
@@ -61,6 +62,9 @@ def main(argv=None):
     parser.add_argument("--knobs", nargs="+", default=["default"],
                         help='weight settings: "default" or knob=value,... (task.Weights.tuned)')
     parser.add_argument("--tag", default="", help="suffix of the JSON name")
+    parser.add_argument("--save-reports", action="store_true",
+                        help="also write each scenario and arm's per-trial report, gzipped, "
+                             "to --out")
     args = parser.parse_args(argv)
     settings = {text: setting(text) for text in args.knobs}
     trials = 2 if args.smoke else args.trials
@@ -87,6 +91,9 @@ def main(argv=None):
                                  runner=runner,
                                  weights=variants if len(variants) > 1 else None)
             parts = montecarlo.split_variants(rep, len(variants))
+            if args.save_reports:
+                save_report(rep, args.out,
+                            f"montecarlo_factors_{args.plant}{args.tag}_{name}_{arm}")
             for text, part in zip(settings, parts, strict=True):
                 out["scenarios"][name][text][arm] = summary(part)
                 print(f"  {text}: success {part['success_rate']:.3f}, crashes "

@@ -20,7 +20,10 @@ arm's options, rates, failed checks and per-seed outcomes, and the paired compar
 
 Without a report, `--trials N` (and `--first-seed`) runs the seeds first .. first + N - 1
 of the default distributions under both arms: the paired comparison of two controllers
-over the distribution itself, in batches of `--batch` (a GPU run).
+over the distribution itself, in batches of `--batch` (a GPU run). `--draws GROUP`
+draws one factor group alone (`montecarlo.factor_arms`: "noise" is the sensor noise on
+top of the loop's mean latency and rotor lag, no push, no model error), so a lever can
+be judged on the failure it is meant for.
 """
 
 import argparse
@@ -35,7 +38,12 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
-from montecarlo_baseline import mpc_overrides, overrides_suffix, progress_printer  # noqa: E402
+from montecarlo_baseline import (  # noqa: E402
+    mpc_overrides,
+    overrides_suffix,
+    progress_printer,
+    save_report,
+)
 
 from dash_jax import montecarlo, scenarios  # noqa: E402
 
@@ -75,6 +83,9 @@ def main(argv=None):
     parser.add_argument("--pick", nargs="+", default=["crashed:0:16", "succeeded:0:8"])
     parser.add_argument("--mpc-a", nargs="*", default=[], metavar="FIELD=VALUE")
     parser.add_argument("--mpc-b", nargs="*", default=[], metavar="FIELD=VALUE")
+    parser.add_argument("--draws", default="all", choices=list(montecarlo.factor_arms()),
+                        help="the distributions: a factor arm of montecarlo.factor_arms() "
+                             '(default "all", the default distributions)')
     parser.add_argument("--tag", default=None, help="file name tag (default from --mpc-b)")
     parser.add_argument("--save-reports", action="store_true",
                         help="also write each arm's per-trial report, gzipped, to --out")
@@ -91,13 +102,16 @@ def main(argv=None):
     duration = 0.3 if args.smoke else None
     arms = {"a": mpc_overrides(args.mpc_a), "b": mpc_overrides(args.mpc_b)}
     tag = args.tag or overrides_suffix(arms["b"])[1:] or "default"
-    out = {"scenario": args.scenario, "report": args.report,
+    tag = tag if args.draws == "all" else f"{args.draws}_{tag}"
+    dist = montecarlo.factor_arms()[args.draws]
+    out = {"scenario": args.scenario, "draws": args.draws, "report": args.report,
            "pick": args.pick if args.report else None, "seeds": seeds, "arms": {}}
     args.out = output_dir(args)
     reps = []
     for label, opts in arms.items():
         rep = montecarlo.run(args.scenario, len(seeds), duration=duration,
-                             controller=montecarlo.harness_controller(**opts), seeds=seeds,
+                             controller=montecarlo.harness_controller(dist, **opts),
+                             dist=dist, seeds=seeds,
                              batch=args.batch,
                              progress=progress_printer(f"{args.scenario} {label}"))
         reps.append(rep)
@@ -107,10 +121,7 @@ def main(argv=None):
             "outcomes": {r["seed"]: {"success": r["success"], "crashed": r["crashed"]}
                          for r in rep["results"]}}
         if args.save_reports:
-            os.makedirs(args.out, exist_ok=True)
-            path = os.path.join(args.out, f"montecarlo_seeds_{args.scenario}_{tag}_{label}.json.gz")
-            with gzip.open(path, "wt") as f:
-                json.dump(rep, f)
+            save_report(rep, args.out, f"montecarlo_seeds_{args.scenario}_{tag}_{label}")
         print(f"{args.scenario} {label} {opts}: success {rep['success_rate']:.3f}, "
               f"crashes {rep['crash_rate']:.3f}", flush=True)
     out["paired"] = montecarlo.paired(*reps)
