@@ -193,7 +193,12 @@ def _compare(args) -> int:
 
 
 def scenario_kwargs(args, name, duration=None) -> dict:
-    """The scenario's own parameters from the command line (those it takes)."""
+    """The scenario's own parameters from the command line (those it takes). A traverse
+    with --speed and no --obstacle-x places the strip as the default traverse does
+    (`scenarios.traverse_layout`: the same lead time), and without --duration it lasts
+    long enough to cross the strip and hop after it."""
+    from dash_jax import scenarios
+
     kwargs = {} if duration is None else {"duration": duration}
     if args.start_velocity is not None:
         kwargs["start_velocity"] = tuple(args.start_velocity)
@@ -203,6 +208,13 @@ def scenario_kwargs(args, name, duration=None) -> dict:
         for key in ("obstacle_x", "strip_length", "strip_width"):
             if getattr(args, key) is not None:
                 kwargs[key] = getattr(args, key)
+        # the default layout's lead at any --speed (`scenarios.traverse_layout`)
+        x, run_s = scenarios.traverse_layout(
+            args.speed or 0.3, kwargs.get("strip_length", 0.3))
+        if args.speed is not None:
+            kwargs.setdefault("obstacle_x", x)
+        if duration is None:
+            kwargs["duration"] = run_s
     return kwargs
 
 
@@ -612,7 +624,8 @@ def main(argv=None) -> int:
                          "hop, fly over, hop"}
     for name, text in helps.items():
         p = sub.add_parser(name, help=text)
-        _add_sim_options(p, DURATIONS[name])
+        # traverse: None, its duration follows --speed (`scenarios.traverse_layout`)
+        _add_sim_options(p, None if name == "traverse" else DURATIONS[name])
         p.set_defaults(func=_scenario)
     p = sub.add_parser("compare", help="hopping vs hovering injected effort")
     _add_sim_options(p, 10.0)

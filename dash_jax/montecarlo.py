@@ -121,10 +121,8 @@ def factor_arms(dist: Distributions | None = None) -> dict[str, Distributions]:
     return arms
 
 
-# [m] the strip's keep-out reaches this far beyond the strip at ground level
-STRIP_REACH = float(np.sqrt(scenarios.STRIP_RADIUS**2 - scenarios.STRIP_DEPTH**2)
-                    - scenarios.STRIP_END)
-HOPS_AFTER_TIME = 3.0  # [s] after the strip: time for TRAVERSE_HOPS hops (0.6 s each)
+STRIP_REACH = scenarios.STRIP_REACH  # [m] the keep-out's reach beyond the strip
+HOPS_AFTER_TIME = scenarios.HOPS_AFTER_TIME  # [s] of hopping after the strip
 
 
 def loop_config(**overrides) -> sim.SimConfig:
@@ -192,8 +190,8 @@ def draw(seed: int, scenario: str, duration: float, dist: Distributions) -> Tria
     if scenario == "traverse":
         f["strip_length"] = u(dist.strip_length)
         f["traverse_lead"] = u(dist.traverse_lead)
-        f["obstacle_x"] = (f["speed"] * f["traverse_lead"] + STRIP_REACH
-                           + f["strip_length"] / 2)
+        f["obstacle_x"] = scenarios.traverse_layout(f["speed"], f["strip_length"],
+                                                    f["traverse_lead"])[0]
     return Trial(int(seed), f)
 
 

@@ -115,6 +115,27 @@ def traverse(params: DashParams, duration: float = DURATIONS["traverse"], speed:
 STRIP_DEPTH = 0.6  # [m] the strip's keep-out box lies this far below the ground
 STRIP_RADIUS = 0.7  # [m] ... and keeps out everything within this distance of it
 STRIP_END = 0.15  # [m] the box ends this far inside each end of the strip
+# [m] the strip's keep-out reaches this far beyond the strip at ground level
+STRIP_REACH = float(np.sqrt(STRIP_RADIUS**2 - STRIP_DEPTH**2) - STRIP_END)
+HOPS_AFTER_TIME = 3.0  # [s] after the strip: time for TRAVERSE_HOPS hops (0.6 s each)
+# [s] of hopping before the keep-out in the default traverse (0.3 m/s, strip at x = 2 m)
+TRAVERSE_LEAD = (2.0 - STRIP_REACH - 0.15) / 0.3
+
+
+def traverse_layout(speed: float, strip_length: float = 0.3,
+                    lead: float = TRAVERSE_LEAD) -> tuple[float, float]:
+    """(obstacle_x [m], duration [s]) of a traverse at `speed` [m/s]: the strip's centre
+    where its keep-out begins after `lead` [s] of hopping at that speed, and a run long
+    enough to cross the strip and its keep-out at that speed and hop `HOPS_AFTER_TIME`
+    after it, at least `DURATIONS["traverse"]`. The default traverse's layout at its
+    0.3 m/s (the strip at 2 m, 14 s) keeps its lead at every speed, so a slow command
+    still reaches the strip early and hops after it (at 0.15 m/s the strip at 2 m was
+    reached only at the end of the 14 s)."""
+    if not (np.isfinite(speed) and speed > 0):
+        raise ValueError(f"traverse_layout: speed must be > 0 m/s, got {speed!r}")
+    x = speed * lead + STRIP_REACH + strip_length / 2
+    cross = (strip_length + 2 * STRIP_REACH) / speed
+    return float(x), float(max(DURATIONS["traverse"], np.ceil(lead + cross + HOPS_AFTER_TIME)))
 
 
 def strip_zone(x: float, length: float, width: float, depth: float = STRIP_DEPTH,
@@ -233,6 +254,7 @@ def check(name: str, summary: dict) -> dict:
 
 __all__ = ["Scenario", "SCENARIOS", "hop", "hover", "fly", "traverse", "check", "evaluate",
            "phases_around", "strip_zone", "STRIP_DEPTH", "STRIP_RADIUS", "STRIP_END",
+           "STRIP_REACH", "HOPS_AFTER_TIME", "TRAVERSE_LEAD", "traverse_layout",
            "HOP_APEX", "HOP_RATE", "TRAVERSE_HOPS", "RECENTRE_TIME", "RECENTRE_RADIUS",
            "recentre", "SPEED_MARGIN", "SPEED_TOLERANCE", "SPEED_WINDOW",
            "OBSTACLE_SLOTS", "CRUISE_HEIGHT", "DURATIONS"]

@@ -5,7 +5,7 @@ from unittest import mock
 
 import pytest
 
-from dash_jax import cli, montecarlo, mpc, sim
+from dash_jax import cli, montecarlo, mpc, scenarios, sim
 
 
 def _parsed(argv):
@@ -66,3 +66,33 @@ def test_parameter_files_set_the_model_and_the_plant(tmp_path):
     assert float(plant.spring_stiffness) == pytest.approx(0.5 * 1500.0)
     assert float(cli.model_params(_parsed(["hop"])).spring_stiffness) == float(
         DashParams.default().spring_stiffness)
+
+
+def test_traverse_layout_follows_the_speed():
+    # the default traverse as before: the strip at 2 m, 14 s
+    kwargs = cli.scenario_kwargs(_parsed(["traverse"]), "traverse")
+    assert kwargs == {"duration": scenarios.DURATIONS["traverse"]}
+    assert scenarios.traverse_layout(0.3) == (pytest.approx(2.0), 14.0)
+    # a slower command keeps the lead (the keep-out begins after the same hopping time)
+    # and lasts until HOPS_AFTER_TIME after the keep-out at that speed
+    for speed, length in ((0.1, 1.0), (0.15, 0.3), (0.5, 0.2)):
+        kwargs = cli.scenario_kwargs(
+            _parsed(["traverse", "--speed", str(speed), "--strip-length", str(length)]),
+            "traverse")
+        keep_out_start = kwargs["obstacle_x"] - length / 2 - scenarios.STRIP_REACH
+        assert keep_out_start / speed == pytest.approx(scenarios.TRAVERSE_LEAD)
+        end = (keep_out_start + length + 2 * scenarios.STRIP_REACH) / speed
+        assert kwargs["duration"] >= end + scenarios.HOPS_AFTER_TIME
+        assert kwargs["duration"] >= scenarios.DURATIONS["traverse"]
+    # what the command line gives is kept
+    kwargs = cli.scenario_kwargs(
+        _parsed(["traverse", "--speed", "0.15", "--obstacle-x", "3", "--duration", "9"]),
+        "traverse", 9.0)
+    assert (kwargs["obstacle_x"], kwargs["duration"]) == (3.0, 9.0)
+    # the Monte Carlo places its strips the same way
+    trial = montecarlo.draw(3, "traverse", 22.0, montecarlo.Distributions())
+    f = trial.factors
+    assert f["obstacle_x"] == scenarios.traverse_layout(f["speed"], f["strip_length"],
+                                                        f["traverse_lead"])[0]
+    with pytest.raises(ValueError, match="speed"):
+        scenarios.traverse_layout(0.0)
