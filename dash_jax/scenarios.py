@@ -126,16 +126,20 @@ def traverse_layout(speed: float, strip_length: float = 0.3,
                     lead: float = TRAVERSE_LEAD) -> tuple[float, float]:
     """(obstacle_x [m], duration [s]) of a traverse at `speed` [m/s]: the strip's centre
     where its keep-out begins after `lead` [s] of hopping at that speed, and a run long
-    enough to cross the strip and its keep-out at that speed and hop `HOPS_AFTER_TIME`
-    after it, at least `DURATIONS["traverse"]`. The default traverse's layout at its
-    0.3 m/s (the strip at 2 m, 14 s) keeps its lead at every speed, so a slow command
-    still reaches the strip early and hops after it (at 0.15 m/s the strip at 2 m was
-    reached only at the end of the 14 s)."""
+    enough to cross the strip and its keep-out at that speed and then hop for
+    `HOPS_AFTER_TIME`, or for three of the speed check's windows (`SPEED_WINDOW`, every
+    0.5 s) once the body is `SPEED_MARGIN` past the strip, whichever is longer; at least
+    `DURATIONS["traverse"]`. The default traverse's layout at its 0.3 m/s (the strip at
+    2 m, 14 s) keeps its lead at every speed, so a slow command still reaches the strip
+    early and hops after it (at 0.15 m/s the strip at 2 m was reached only at the end of
+    the 14 s). At slow speeds the lead leaves no whole window before the strip (0.15
+    m/s: the body is within SPEED_MARGIN of it from 3.5 s), so the windows are after it."""
     if not (np.isfinite(speed) and speed > 0):
         raise ValueError(f"traverse_layout: speed must be > 0 m/s, got {speed!r}")
     x = speed * lead + STRIP_REACH + strip_length / 2
     cross = (strip_length + 2 * STRIP_REACH) / speed
-    return float(x), float(max(DURATIONS["traverse"], np.ceil(lead + cross + HOPS_AFTER_TIME)))
+    after = max(HOPS_AFTER_TIME, (SPEED_MARGIN - STRIP_REACH) / speed + SPEED_WINDOW + 1.0)
+    return float(x), float(max(DURATIONS["traverse"], np.ceil(lead + cross + after)))
 
 
 def strip_zone(x: float, length: float, width: float, depth: float = STRIP_DEPTH,

@@ -83,6 +83,9 @@ def test_traverse_layout_follows_the_speed():
         assert keep_out_start / speed == pytest.approx(scenarios.TRAVERSE_LEAD)
         end = (keep_out_start + length + 2 * scenarios.STRIP_REACH) / speed
         assert kwargs["duration"] >= end + scenarios.HOPS_AFTER_TIME
+        # room for speed windows once the body is SPEED_MARGIN past the strip
+        past = (kwargs["obstacle_x"] + length / 2 + scenarios.SPEED_MARGIN) / speed
+        assert kwargs["duration"] >= past + scenarios.SPEED_WINDOW + 1.0 - 1e-9
         assert kwargs["duration"] >= scenarios.DURATIONS["traverse"]
     # what the command line gives is kept
     kwargs = cli.scenario_kwargs(
