@@ -165,14 +165,25 @@ class MPCConfig:
     (`benchmarks/results/montecarlo_lcp_thrust_gain_rate{0.1,0.03}_cpu.json`). The
     feedback already absorbs a steady thrust error (fly with the 10 % heavier robot:
     velocity RMS 0.015 m/s with and without it); it is there for a robot whose thrust
-    drifts (a battery's sag), to be judged on it;
+    drifts (a battery's sag), to be judged on it. Nor does it stop the hovering of a
+    robot stronger than its model: on hop's model-error arm (`montecarlo.factor_arms`
+    "model", 12 seeds) two trials hover the whole run with it (seeds 2, 3) as without it
+    (2, 11; T/W 1.10 and 1.17 of the model's;
+    `benchmarks/results/montecarlo_seeds_hop_model_tg01_cpu.json`);
     return_time [s], return_speed [m/s]: the horizontal reference velocity gains the
     robot's offset from the reference's first knot over return_time, at most
     return_speed (0: off), so the plan that heads back to a hold point at that speed
     pays no velocity cost (`govern_reference`). Off by default: hopping in place, 24
     seeds, the robot was back within 0.1 m 3 s after the push in 5, 5 and 4 trials of
     24 with return_time off, 1 s and 2 s (successes / crashes 3 / 4, 5 / 5, 4 / 5;
-    `benchmarks/results/montecarlo_lcp_return_time{0.0,1.0,2.0}_cpu.json`);
+    `benchmarks/results/montecarlo_lcp_return_time{0.0,1.0,2.0}_cpu.json`). Again
+    with today's defaults: in the ideal loop a 0.5 m/s push (hop, 3 s) left 0.072 m of
+    error from 3 s after it with return_time off, 0.085 at 1 s and 0.053 at 0.5 s (both
+    overshoot: the velocity changes only at touchdowns, about a hop late), 0.017 at 2 s
+    (a throwaway run); in the real loop, hop seeds 0 to 23 of the default distributions,
+    2 s gave successes / crashes 8 / 0 against 12 / 4, re-centring failing in 16 trials
+    against 12 (`benchmarks/results/montecarlo_seeds_hop_rt2_cpu.json`): the delays and
+    model errors leave the real loop no room for more position gain;
     state_filter: (position, attitude, velocity, body rate) weights of the last plan's
     prediction against the measurement-based one in flight (`filter`; 0: the
     measurement alone). Off by default: velocity and body rate at 0.5, 24 seeds,
@@ -181,7 +192,13 @@ class MPCConfig:
     (`benchmarks/results/montecarlo_lcp_state_filter_v05{,_from24}_cpu.json` against
     `montecarlo_lcp_return_time0.0_cpu.json`, `montecarlo_lcp_hop_from24_cpu.json`,
     `montecarlo_lcp_cold1_margin50_cpu.json`): more hops that re-centre, as many
-    crashes or more, nothing 48 seeds can tell apart;
+    crashes or more, nothing 48 seeds can tell apart. With today's defaults and the
+    attitude too, (0, 0.5, 0.5, 0.5): on the noise alone (`montecarlo.factor_arms`
+    "noise", hop, 12 seeds) 12 successes against 9, the largest error after 3 s 0.089
+    m against 0.287 (`benchmarks/results/montecarlo_seeds_hop_noise_sf_rvw05_cpu.json`),
+    but on the default distributions, hop seeds 0 to 23, 10 / 2 against 12 / 4, with
+    re-centring failing in 14 trials against 12 (`montecarlo_seeds_hop_sf_rvw05_cpu.json`):
+    the plan's prediction it blends in is wrong by the model errors and the push;
     vane_margin: the plans count on this fraction of the vanes' identified effect (c4,
     `planning_task`): a robustness margin for what the vanes lose between plan and robot
     (the servos' slew, the rotors' lag under the vanes' thrust-proportional force,
