@@ -209,8 +209,7 @@ def scenario_kwargs(args, name, duration=None) -> dict:
             if getattr(args, key) is not None:
                 kwargs[key] = getattr(args, key)
         # the default layout's lead at any --speed (`scenarios.traverse_layout`)
-        x, run_s = scenarios.traverse_layout(
-            args.speed or 0.3, kwargs.get("strip_length", 0.3))
+        x, run_s = scenarios.traverse_layout(args.speed, kwargs.get("strip_length"))
         if args.speed is not None:
             kwargs.setdefault("obstacle_x", x)
         if duration is None:

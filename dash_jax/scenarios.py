@@ -28,6 +28,8 @@ HOP_APEX = 0.10  # [m] energy target of hopping: a 10 cm hop
 OBSTACLE_SLOTS = 2  # keep-out slots of every scenario's task (one shape, one compile)
 CRUISE_HEIGHT = 1.5  # [m] base height of hover and flight
 DURATIONS = {"hop": 10.0, "hover": 8.0, "fly": 8.0, "traverse": 14.0}  # [s] defaults
+# the default traverse: command [m/s], strip centre [m] and length [m]
+TRAVERSE_DEFAULTS = {"speed": 0.3, "obstacle_x": 2.0, "strip_length": 0.3}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,8 +88,10 @@ def fly(params: DashParams, duration: float = DURATIONS["fly"], speed: float = 0
                     _start((0.0, 0.0, CRUISE_HEIGHT), start_velocity), duration)
 
 
-def traverse(params: DashParams, duration: float = DURATIONS["traverse"], speed: float = 0.3,
-             obstacle_x: float = 2.0, strip_length: float = 0.3, strip_width: float = 2.4,
+def traverse(params: DashParams, duration: float = DURATIONS["traverse"],
+             speed: float = TRAVERSE_DEFAULTS["speed"],
+             obstacle_x: float = TRAVERSE_DEFAULTS["obstacle_x"],
+             strip_length: float = TRAVERSE_DEFAULTS["strip_length"], strip_width: float = 2.4,
              strip_height: float = 0.05, start_velocity=(0.0, 0.0, 0.0)) -> Scenario:
     """Hop at `speed` along x across a strip the robot may not land on (a low platform
     `strip_length` x `strip_width` x `strip_height` m centred at x = obstacle_x), too
@@ -119,10 +123,11 @@ STRIP_END = 0.15  # [m] the box ends this far inside each end of the strip
 STRIP_REACH = float(np.sqrt(STRIP_RADIUS**2 - STRIP_DEPTH**2) - STRIP_END)
 HOPS_AFTER_TIME = 3.0  # [s] after the strip: time for TRAVERSE_HOPS hops (0.6 s each)
 # [s] of hopping before the keep-out in the default traverse (0.3 m/s, strip at x = 2 m)
-TRAVERSE_LEAD = (2.0 - STRIP_REACH - 0.15) / 0.3
+TRAVERSE_LEAD = ((TRAVERSE_DEFAULTS["obstacle_x"] - STRIP_REACH
+                  - TRAVERSE_DEFAULTS["strip_length"] / 2) / TRAVERSE_DEFAULTS["speed"])
 
 
-def traverse_layout(speed: float, strip_length: float = 0.3,
+def traverse_layout(speed: float | None = None, strip_length: float | None = None,
                     lead: float = TRAVERSE_LEAD) -> tuple[float, float]:
     """(obstacle_x [m], duration [s]) of a traverse at `speed` [m/s]: the strip's centre
     where its keep-out begins after `lead` [s] of hopping at that speed, and a run long
@@ -133,7 +138,11 @@ def traverse_layout(speed: float, strip_length: float = 0.3,
     2 m, 14 s) keeps its lead at every speed, so a slow command still reaches the strip
     early and hops after it (at 0.15 m/s the strip at 2 m was reached only at the end of
     the 14 s). At slow speeds the lead leaves no whole window before the strip (0.15
-    m/s: the body is within SPEED_MARGIN of it from 3.5 s), so the windows are after it."""
+    m/s: the body is within SPEED_MARGIN of it from 3.5 s), so the windows are after it.
+    speed, strip_length: None for the default traverse's (`TRAVERSE_DEFAULTS`)."""
+    speed = TRAVERSE_DEFAULTS["speed"] if speed is None else speed
+    if strip_length is None:
+        strip_length = TRAVERSE_DEFAULTS["strip_length"]
     if not (np.isfinite(speed) and speed > 0):
         raise ValueError(f"traverse_layout: speed must be > 0 m/s, got {speed!r}")
     x = speed * lead + STRIP_REACH + strip_length / 2
@@ -258,7 +267,8 @@ def check(name: str, summary: dict) -> dict:
 
 __all__ = ["Scenario", "SCENARIOS", "hop", "hover", "fly", "traverse", "check", "evaluate",
            "phases_around", "strip_zone", "STRIP_DEPTH", "STRIP_RADIUS", "STRIP_END",
-           "STRIP_REACH", "HOPS_AFTER_TIME", "TRAVERSE_LEAD", "traverse_layout",
+           "STRIP_REACH", "HOPS_AFTER_TIME", "TRAVERSE_LEAD", "TRAVERSE_DEFAULTS",
+           "traverse_layout",
            "HOP_APEX", "HOP_RATE", "TRAVERSE_HOPS", "RECENTRE_TIME", "RECENTRE_RADIUS",
            "recentre", "SPEED_MARGIN", "SPEED_TOLERANCE", "SPEED_WINDOW",
            "OBSTACLE_SLOTS", "CRUISE_HEIGHT", "DURATIONS"]
