@@ -126,6 +126,23 @@ class Client:
         assert self.wait(timeout, acks), f"no COMMAND_ACK of command {command}"
         return acks()[0].result
 
+    def request_offboard(self, tries=20, spacing=0.25):
+        """MAV_CMD_DO_SET_MODE to OFFBOARD until ACCEPTED (at most `tries`, `spacing` [s]
+        apart); the last result and the attempts made. The emulator's clock may lag the
+        wall clock on a loaded machine (two test workers, a compile beside it): a stall
+        longer than 1 / OFFBOARD_MIN_RATE restarts its proof of the stream
+        (OFFBOARD_PROOF_S), so a stream of 1.2 s on the wall clock can still be short
+        there. The deploy loop asks again too (`runtime.Deploy._engage`)."""
+        attempts = 0
+        while True:
+            attempts += 1
+            result = self.command(mav.MAV_CMD_DO_SET_MODE,
+                                  mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                  protocol.PX4_MAIN_MODE["OFFBOARD"])
+            if result == mav.MAV_RESULT_ACCEPTED or attempts == tries:
+                return result, attempts
+            self.wait(spacing)
+
     def heartbeat_until(self, predicate, since, timeout):
         """Wait for a HEARTBEAT after `since` with predicate(msg); its receipt time."""
         found = lambda: [t for t, m in self.timed("HEARTBEAT", since) if predicate(m)]
@@ -211,9 +228,18 @@ class Flight:
                          "brake": _pwm_controls(params, 0.7 * mg)}
 
     def stage(self, name):
+        """A stage that failed fails every later call the same way: running it again
+        would start from the state the failure left (a stream already on, say) and report
+        a misleading second failure."""
         for stage in self.ORDER[:self.ORDER.index(name) + 1]:
             if stage not in self.done:
-                self.done[stage] = getattr(self, "_" + stage)()
+                try:
+                    self.done[stage] = getattr(self, "_" + stage)()
+                except BaseException as error:
+                    self.done[stage] = error
+                    raise
+            if isinstance(self.done[stage], BaseException):
+                raise RuntimeError(f"stage {stage!r} failed earlier") from self.done[stage]
         return self.done[name]
 
     def _passive(self):
@@ -240,10 +266,9 @@ class Flight:
         r["stream_end"] = time.monotonic()
         r["imu_default"] = c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL,
                                      mav.MAVLINK_MSG_ID_HIGHRES_IMU, 0)
-        r["accepted"] = c.command(mav.MAV_CMD_DO_SET_MODE, custom,
-                                  protocol.PX4_MAIN_MODE["OFFBOARD"])
+        r["accepted"], r["attempts"] = c.request_offboard()
         r["heartbeat"] = c.heartbeat_until(lambda m: _mode(m) == "OFFBOARD",
-                                           r["stream_end"], 2.0)
+                                           r["stream_end"], 5.0)
         return r
 
     def _armed(self):
@@ -552,15 +577,7 @@ def test_faults_are_visible_after_fault_after(emulators):
     process.ready()
     client.stream(protocol.disarmed_actuators())
     client.wait(1.1)
-    # the emulator's clock may lag the wall clock on a loaded machine (two test workers):
-    # its proof of the stream (OFFBOARD_PROOF_S) can still be short here, so ask again
-    for _ in range(8):
-        result = client.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                protocol.PX4_MAIN_MODE["OFFBOARD"])
-        if result == mav.MAV_RESULT_ACCEPTED:
-            break
-        client.wait(0.25)
-    assert result == mav.MAV_RESULT_ACCEPTED
+    assert client.request_offboard()[0] == mav.MAV_RESULT_ACCEPTED
     assert client.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     client.wait(FAULT_AFTER + 0.8)
     client.stream(None)
