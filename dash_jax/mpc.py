@@ -142,7 +142,14 @@ class MPCConfig:
     hop crashes halve (12 -> 6), traverse is unchanged within what they can tell (25 ->
     23). Adding a minimum-thrust start as well (1.0, 0.0) gave traverse 7 successes and
     8 crashes, with 13 keep-out violations (its landing plans reach into the strip), so
-    it is not the default. The tick costs more (`benchmarks/results/mpc_step_cpu.json`);
+    it is not the default. Again with today's other defaults (cold_start_margin 150,
+    vane margin 0.8), same seeds: it ends the hover trap of a robot stronger than its
+    model (`montecarlo.factor_arms` "model", hop, 12 seeds: 12 successes against 10, the
+    two that hovered the whole run hop; `montecarlo_seeds_hop_model_cs10_00_cpu.json`),
+    on the default distributions hop seeds 0 to 23 give 13 / 2 against 12 / 4
+    (successes / crashes), but traverse 5 / 7 against 7 / 5, keep-out violations 11
+    against 6 (`montecarlo_seeds_{hop,traverse}_cs10_00_cpu.json`): still not the
+    default. The tick costs more (`benchmarks/results/mpc_step_cpu.json`);
     cold_start_margin [cost units]: a cold start's plan replaces the warm start's only
     where it costs at least this much less (`Controller.best_start`): hysteresis for plan
     continuity, in the units of the task's cost (`task.Weights`). Without it the
