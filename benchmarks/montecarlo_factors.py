@@ -4,6 +4,8 @@
     python benchmarks/montecarlo_factors.py --scenarios hop --arms mean push
     python benchmarks/montecarlo_factors.py --scenarios hop --arms push \
         --knobs default tvel=50 tvel=50,att=200                       # weight settings
+    python benchmarks/montecarlo_factors.py --scenarios hop --arms all \
+        --mpc "cold_starts=(1.0,0.0)" --knobs default cap=300        # another controller
     python benchmarks/montecarlo_factors.py --smoke                   # 2 short trials
 
 For each scenario, runs `montecarlo.run` once per arm of `montecarlo.factor_arms()`:
@@ -14,7 +16,8 @@ Every arm runs the same controller, trial length and seeds 0 .. trials - 1 with 
 compiled batch (`montecarlo.Runner`), so the arms differ by their draws alone. With
 --knobs, every seed of an arm runs once per weight setting (`task.Weights.tuned` knobs,
 traced, so one compiled batch holds them side by side; "default" is
-`Weights.default()`). Writes
+`Weights.default()`); --mpc FIELD=VALUE items replace `MPCConfig` fields of the
+harness's controller for every arm. Writes
 benchmarks/results/montecarlo_factors_<plant>_<backend>.json (--tag: a suffix),
 rewritten after every arm: per scenario, setting and arm the success and crash rates
 with 95 % intervals, the failed checks, the crash reasons and the wall time
@@ -31,7 +34,13 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
-from montecarlo_baseline import KINDS, progress_printer, save_report, summary  # noqa: E402
+from montecarlo_baseline import (  # noqa: E402
+    KINDS,
+    mpc_overrides,
+    progress_printer,
+    save_report,
+    summary,
+)
 
 from dash_jax import montecarlo  # noqa: E402
 from dash_jax import task as task_lib  # noqa: E402
@@ -61,6 +70,8 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, default=None)
     parser.add_argument("--knobs", nargs="+", default=["default"],
                         help='weight settings: "default" or knob=value,... (task.Weights.tuned)')
+    parser.add_argument("--mpc", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="MPCConfig overrides of the harness's controller, every arm")
     parser.add_argument("--tag", default="", help="suffix of the JSON name")
     parser.add_argument("--save-reports", action="store_true",
                         help="also write each scenario and arm's per-trial report, gzipped, "
@@ -71,8 +82,9 @@ def main(argv=None):
     args.out = output_dir(args)
     dist = montecarlo.Distributions()
     config = montecarlo.loop_config(plant_kind=KINDS[args.plant]())
-    controller = montecarlo.harness_controller(dist)
-    out = {"plant": args.plant, "trials": trials, "arms": {
+    overrides = mpc_overrides(args.mpc)
+    controller = montecarlo.harness_controller(dist, **overrides)
+    out = {"plant": args.plant, "trials": trials, "mpc_options": overrides, "arms": {
         name: {f: getattr(d, f) for g in montecarlo.FACTOR_GROUPS.values() for f in g}
         for name, d in montecarlo.factor_arms(dist).items() if name in args.arms},
         "knobs": settings, "scenarios": {}}
