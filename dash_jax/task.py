@@ -45,15 +45,43 @@ class Weights:
     (p_ref_xy + tau v_ref_xy)|^2 at knot N, which stands for the hops beyond the
     horizon: it prices the position error the robot will have about tau later, so a
     robot that ends the horizon moving towards its reference at |error| / tau pays
-    nothing and one moving away pays for its error and its speed together (default
-    weight 0: off).
+    nothing and one moving away pays for its error and its speed together.
+
+    The capture term is off by default (`WEIGHT_KNOBS` "cap" 0, "tau" 0.5 s), though it
+    is the strongest hop lever measured so far. With the terminal position (3000 / m^2)
+    and velocity (6000 / (m/s)^2) weights alone the horizon's end asks for a return at
+    about a quarter of the offset per second, too slow to be back within 0.1 m 3 s after
+    a push. Judged by the Monte Carlo harness, default distributions, same seeds, both
+    settings in one compiled batch (`benchmarks/montecarlo_factors.py --arms all --knobs
+    default cap=10000`), on one NVIDIA H100, successes / crashes with 10000 / m^2
+    against without: hop 225 / 20 against 165 / 38 of 400 (seed by seed 91 successes
+    with the term alone and 31 without it alone, exact sign test p = 5e-8; crashes 16
+    against 34, p = 0.015; re-centring failing in 150 trials against 230), traverse
+    44 / 27 against 44 / 31 of 150 (speed windows failing 86 against 96, but keep-out
+    violations 40 against 27: 31 trials violate with it alone, 18 without it alone)
+    (`benchmarks/results/montecarlo_factors_lcp_cap_gpu_gpu.json`,
+    `montecarlo_factors_lcp_cap_trav_gpu_gpu.json`, the per-trial reports beside them).
+    Why it is not the default: with 10000 the ideal-loop traverse (the README's first
+    command) flies on after the strip, 0 hops after it (326 N s of injected effort),
+    failing its check; with the minimum-thrust start as well (`MPCConfig.cold_starts`
+    (1.0, 0.0)) it passes with 3 hops before the strip; at 3000 it passes alone (7
+    hops before, 11 after, speed windows 0.049 m/s off; throwaway runs). On this
+    2-core CPU, hop seeds 0 to 23 of the default distributions, 1000 and 3000 / m^2
+    gave 12 / 2 and 13 / 2 against 12 / 4 without the term
+    (`benchmarks/results/montecarlo_factors_lcp_cap_hop_cpu.json`); 10000 gave 17 / 1,
+    30000 15 / 1 and 10000 at tau = 1 s 15 / 1 against 13 / 4
+    (`montecarlo_factors_lcp_cap2_hop_cpu.json`; the term-free arm of the two runs
+    differs by one trial: the batches were composed differently, and the closed loop
+    turns rounding into another trajectory). 3000 wants its own large run on every
+    scenario before it becomes the default.
     """
 
     state: jnp.ndarray
     energy: jnp.ndarray
     control: jnp.ndarray
     terminal: jnp.ndarray
-    capture: jnp.ndarray = dataclasses.field(default_factory=lambda: np.array([0.0, 0.5]))
+    capture: jnp.ndarray = dataclasses.field(default_factory=lambda: np.array(
+        [WEIGHT_KNOBS["cap"], WEIGHT_KNOBS["tau"]], float))
 
     @staticmethod
     def default() -> Weights:

@@ -93,14 +93,17 @@ def test_cost_is_the_papers_objective(params, controller):
     dxN = np.asarray(state.difference(x, data.X_ref[-1]))
     termN = np.sum(w.terminal[:-1] * w.state * dxN**2) + w.terminal[-1] * w.energy * (
         E - float(task.reference.energy))**2
-    assert float(prob.terminal(x, data)) == pytest.approx(termN, rel=1e-12)
     # the capture term adds weight * |p_xy + tau v_xy - (p_ref + tau v_ref)_xy|^2
+    ref = np.asarray(data.X_ref[-1])
+    e = lambda tau: (np.asarray(state.position(x)) - state.position(ref)
+                     + tau * (np.asarray(state.velocity(x)) - state.velocity(ref)))[:2]
+    weight, tau = np.asarray(w.capture, float)  # the default's (off: weight 0)
+    assert float(prob.terminal(x, data)) == pytest.approx(
+        termN + weight * e(tau) @ e(tau), rel=1e-12)
     cap = dataclasses.replace(task, weights=task_lib.Weights.tuned(cap=30.0, tau=0.4))
     data_cap = controller.problem_data(cap, 0.0, jnp.float64)
-    ref = np.asarray(data.X_ref[-1])
-    e = (np.asarray(state.position(x)) - state.position(ref)
-         + 0.4 * (np.asarray(state.velocity(x)) - state.velocity(ref)))[:2]
-    assert float(prob.terminal(x, data_cap)) == pytest.approx(termN + 30.0 * e @ e, rel=1e-12)
+    assert float(prob.terminal(x, data_cap)) == pytest.approx(
+        termN + 30.0 * e(0.4) @ e(0.4), rel=1e-12)
 
 
 def test_keep_out_matches_geometry(params):
