@@ -72,8 +72,10 @@ class Weights:
     30000 15 / 1 and 10000 at tau = 1 s 15 / 1 against 13 / 4
     (`montecarlo_factors_lcp_cap2_hop_cpu.json`; the term-free arm of the two runs
     differs by one trial: the batches were composed differently, and the closed loop
-    turns rounding into another trajectory). 3000 wants its own large run on every
-    scenario before it becomes the default.
+    turns rounding into another trajectory). At 3000, traverse seeds 0 to 23 gave
+    6 / 5 against 6 / 6, keep-out violations 5 against 7
+    (`montecarlo_factors_lcp_cap3000_traverse_cpu.json`): 3000 wants its own large run
+    on every scenario before it becomes the default.
     """
 
     state: jnp.ndarray
