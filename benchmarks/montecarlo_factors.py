@@ -5,7 +5,7 @@
     python benchmarks/montecarlo_factors.py --scenarios hop --arms push \
         --knobs default tvel=50 tvel=50,att=200                       # weight settings
     python benchmarks/montecarlo_factors.py --scenarios hop --arms all \
-        --mpc "cold_starts=(1.0,0.0)" --knobs default cap=300        # another controller
+        --mpc "cold_starts=(1.0,0.0)" --knobs default cap=3000       # another controller
     python benchmarks/montecarlo_factors.py --smoke                   # 2 short trials
 
 For each scenario, runs `montecarlo.run` once per arm of `montecarlo.factor_arms()`:
