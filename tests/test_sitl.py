@@ -128,20 +128,20 @@ class Client:
 
     def request_offboard(self, tries=20, spacing=0.25):
         """MAV_CMD_DO_SET_MODE to OFFBOARD until ACCEPTED (at most `tries`, `spacing` [s]
-        apart); the last result and the attempts made. The emulator's clock may lag the
+        apart); the last result. The emulator's clock may lag the
         wall clock on a loaded machine (two test workers, a compile beside it): a stall
         longer than 1 / OFFBOARD_MIN_RATE restarts its proof of the stream
         (OFFBOARD_PROOF_S), so a stream of 1.2 s on the wall clock can still be short
         there. The deploy loop asks again too (`runtime.Deploy._engage`)."""
-        attempts = 0
-        while True:
-            attempts += 1
+        for attempt in range(tries):
+            if attempt:
+                self.wait(spacing)
             result = self.command(mav.MAV_CMD_DO_SET_MODE,
                                   mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                   protocol.PX4_MAIN_MODE["OFFBOARD"])
-            if result == mav.MAV_RESULT_ACCEPTED or attempts == tries:
-                return result, attempts
-            self.wait(spacing)
+            if result == mav.MAV_RESULT_ACCEPTED:
+                break
+        return result
 
     def heartbeat_until(self, predicate, since, timeout):
         """Wait for a HEARTBEAT after `since` with predicate(msg); its receipt time."""
@@ -266,7 +266,7 @@ class Flight:
         r["stream_end"] = time.monotonic()
         r["imu_default"] = c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL,
                                      mav.MAVLINK_MSG_ID_HIGHRES_IMU, 0)
-        r["accepted"], r["attempts"] = c.request_offboard()
+        r["accepted"] = c.request_offboard()
         r["heartbeat"] = c.heartbeat_until(lambda m: _mode(m) == "OFFBOARD",
                                            r["stream_end"], 5.0)
         return r
@@ -577,7 +577,7 @@ def test_faults_are_visible_after_fault_after(emulators):
     process.ready()
     client.stream(protocol.disarmed_actuators())
     client.wait(1.1)
-    assert client.request_offboard()[0] == mav.MAV_RESULT_ACCEPTED
+    assert client.request_offboard() == mav.MAV_RESULT_ACCEPTED
     assert client.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     client.wait(FAULT_AFTER + 0.8)
     client.stream(None)
