@@ -41,6 +41,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
 
 from dash_jax import montecarlo, mpc, plants  # noqa: E402
+from dash_jax import task as task_lib  # noqa: E402
 
 KINDS = {"lcp": plants.LCPPlant, "mjx": plants.MJXPlant, "mujoco": plants.MuJoCoPlant}
 # the controller and loop options of each --controller choice
@@ -59,9 +60,26 @@ def mpc_overrides(items) -> dict:
     return out
 
 
+def weight_setting(text: str) -> dict:
+    """{knob: value} of a --knobs item (`task.Weights.tuned`): "default" or
+    "knob=value,knob=value"."""
+    if text == "default":
+        return {}
+    out = {}
+    for item in text.split(","):
+        name, _, value = item.partition("=")
+        if name not in task_lib.WEIGHT_KNOBS or not value:
+            raise SystemExit(f"--knobs {text!r}: expected knob=value items, knobs "
+                             f"{list(task_lib.WEIGHT_KNOBS)}")
+        out[name] = float(value)
+    return out
+
+
 def overrides_suffix(overrides: dict) -> str:
-    """The file-name part of `mpc_overrides`' fields: "_<field><value>" each, in order."""
-    return "".join(f"_{k}{v}" for k, v in overrides.items())
+    """The file-name part of `mpc_overrides`' fields: "_<field><value>" each, in order
+    (a tuple's entries joined by "-", so the name holds no spaces or brackets)."""
+    text = lambda v: "-".join(map(str, v)) if isinstance(v, (tuple, list)) else str(v)
+    return "".join(f"_{k}{text(v)}" for k, v in overrides.items())
 
 
 def save_report(rep: dict, folder: str, name: str) -> str:

@@ -40,24 +40,11 @@ from montecarlo_baseline import (  # noqa: E402
     progress_printer,
     save_report,
     summary,
+    weight_setting,
 )
 
 from dash_jax import montecarlo  # noqa: E402
 from dash_jax import task as task_lib  # noqa: E402
-
-
-def setting(text):
-    """{knob: value} of a --knobs item: "default" or "knob=value,knob=value"."""
-    if text == "default":
-        return {}
-    out = {}
-    for item in text.split(","):
-        name, _, value = item.partition("=")
-        if name not in task_lib.WEIGHT_KNOBS or not value:
-            raise SystemExit(f"--knobs {text!r}: expected knob=value items, knobs "
-                             f"{list(task_lib.WEIGHT_KNOBS)}")
-        out[name] = float(value)
-    return out
 
 
 def main(argv=None):
@@ -77,7 +64,7 @@ def main(argv=None):
                         help="also write each scenario and arm's per-trial report, gzipped, "
                              "to --out")
     args = parser.parse_args(argv)
-    settings = {text: setting(text) for text in args.knobs}
+    settings = {text: weight_setting(text) for text in args.knobs}
     trials = 2 if args.smoke else args.trials
     args.out = output_dir(args)
     dist = montecarlo.Distributions()

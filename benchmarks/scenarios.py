@@ -4,8 +4,10 @@
     python benchmarks/scenarios.py --plant mujoco  # the same on MuJoCo (C)
     python benchmarks/scenarios.py --smoke         # 0.3 s of each, JSON to a temp folder
     python benchmarks/scenarios.py --mpc thrust_floor=6.0  # MPCConfig() but that field
+    python benchmarks/scenarios.py --only traverse --knobs cap=3000  # other cost weights
 
-Writes benchmarks/results/scenarios_<plant>[_<field><value>...]_<backend>.json: for each
+Writes benchmarks/results/scenarios_<plant>[_<field><value>...][_<knob><value>...]_<backend>.json
+(--knobs: every scenario's weights `task.Weights.tuned` with those knobs): for each
 scenario its summary (`metrics.summarize`, plus `metrics.passage` for traverse) and its
 acceptance checks (`scenarios.check`), and the compare figure, hop over hover injected
 effort over the same 10 s (the paper's 26.78 %). One controller (`MPCConfig()`, with
@@ -15,6 +17,7 @@ ideal loop otherwise.
 """
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -25,9 +28,10 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, write  # noqa: E402
-from montecarlo_baseline import mpc_overrides, overrides_suffix  # noqa: E402
+from montecarlo_baseline import mpc_overrides, overrides_suffix, weight_setting  # noqa: E402
 
 from dash_jax import DashParams, mpc, plants, scenarios, sim  # noqa: E402
+from dash_jax import task as task_lib  # noqa: E402
 
 KINDS = {"lcp": plants.LCPPlant, "mujoco": plants.MuJoCoPlant, "mjx": plants.MJXPlant}
 
@@ -43,8 +47,12 @@ def main(argv=None):
     parser.add_argument("--mpc", nargs="*", default=[], metavar="FIELD=VALUE",
                         help="MPCConfig fields other than the default (Python literals); "
                              "the file name gains _<field><value>")
+    parser.add_argument("--knobs", default="default",
+                        help='cost weights: "default" or knob=value,... (task.Weights.tuned); '
+                             "the file name gains _<knob><value>")
     args = parser.parse_args(argv)
     extra = mpc_overrides(args.mpc)
+    knobs = weight_setting(args.knobs)
     params = DashParams.default().validate()
     controller = mpc.Controller(mpc.MPCConfig(**extra))
     config = sim.SimConfig(plant_kind=KINDS[args.plant]())
@@ -52,11 +60,14 @@ def main(argv=None):
             else sim.make_host_tick(controller, config))
     out = {"mpc_config": {"horizon": controller.config.horizon, "dt": controller.config.dt,
                           "iterations": controller.config.iterations},
-           "mpc_overrides": extra,
+           "mpc_overrides": extra, "weight_knobs": knobs,
            "plant": args.plant, "plant_dt": config.plant_dt, "scenarios": {}}
     for name in args.only:
         duration = 0.3 if args.smoke else DURATIONS[name]
         sc = scenarios.SCENARIOS[name](params, duration=duration)
+        if knobs:
+            sc = dataclasses.replace(sc, task=dataclasses.replace(
+                sc.task, weights=task_lib.Weights.tuned(**knobs)))
         start = time.perf_counter()
         res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration, config,
                            tick_fn=tick)
@@ -72,7 +83,8 @@ def main(argv=None):
         ratio = hop["injected_effort_Ns"] / hover["injected_effort_Ns"]
         out["compare"] = {"duration_s": hop["duration_s"], "ratio": ratio,
                           "paper_ratio": PAPER_RATIO, "passed": ratio <= PAPER_RATIO}
-    write(f"scenarios_{args.plant}" + overrides_suffix(extra), out, args)
+    write(f"scenarios_{args.plant}" + overrides_suffix(extra) + overrides_suffix(knobs), out,
+          args)
 
 
 if __name__ == "__main__":

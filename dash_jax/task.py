@@ -65,7 +65,11 @@ class Weights:
     command) flies on after the strip, 0 hops after it (326 N s of injected effort),
     failing its check; with the minimum-thrust start as well (`MPCConfig.cold_starts`
     (1.0, 0.0)) it passes with 3 hops before the strip; at 3000 it passes alone (7
-    hops before, 11 after, speed windows 0.049 m/s off; throwaway runs). On this
+    hops before, 11 after, speed windows 0.049 m/s off;
+    `benchmarks/results/scenarios_lcp_cap10000.0_cpu.json`,
+    `scenarios_lcp_cold_starts1.0-0.0_cap10000.0_cpu.json`, `scenarios_lcp_cap3000.0_cpu.json`,
+    made by `python benchmarks/scenarios.py --only traverse --knobs cap=10000 [--mpc
+    "cold_starts=(1.0,0.0)"]`). On this
     2-core CPU, hop seeds 0 to 23 of the default distributions, 1000 and 3000 / m^2
     gave 12 / 2 and 13 / 2 against 12 / 4 without the term
     (`benchmarks/results/montecarlo_factors_lcp_cap_hop_cpu.json`); 10000 gave 17 / 1,
