@@ -49,13 +49,15 @@ CONTROLLERS = {"current": ({}, {}),
                "baseline": ({"compensate_delay": False}, {"rotor_lead": 0.0})}
 
 
-def mpc_overrides(items) -> dict:
-    """{field: value} of FIELD=VALUE items naming `MPCConfig` fields (Python literals)."""
+def mpc_overrides(items, config_class=mpc.MPCConfig) -> dict:
+    """{field: value} of FIELD=VALUE items naming fields of config_class (`MPCConfig`
+    by default, `sim.SimConfig` for the loop's; Python literals)."""
     out = {}
     for item in items:
         field, _, value = item.partition("=")
-        if field not in mpc.MPCConfig.__dataclass_fields__ or not value:
-            raise SystemExit(f"{item!r}: expected FIELD=VALUE with an MPCConfig field")
+        if field not in config_class.__dataclass_fields__ or not value:
+            raise SystemExit(f"{item!r}: expected FIELD=VALUE with a "
+                             f"{config_class.__name__} field")
         out[field] = ast.literal_eval(value)
     return out
 

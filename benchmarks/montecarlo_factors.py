@@ -6,6 +6,7 @@
         --knobs default tvel=50 tvel=50,att=200                       # weight settings
     python benchmarks/montecarlo_factors.py --scenarios hop --arms all \
         --mpc "cold_starts=(1.0,0.0)" --knobs default cap=3000       # another controller
+    python benchmarks/montecarlo_factors.py --scenarios hop --sim attitude_filter=0.2
     python benchmarks/montecarlo_factors.py --smoke                   # 2 short trials
 
 For each scenario, runs `montecarlo.run` once per arm of `montecarlo.factor_arms()`:
@@ -17,7 +18,8 @@ compiled batch (`montecarlo.Runner`), so the arms differ by their draws alone. W
 --knobs, every seed of an arm runs once per weight setting (`task.Weights.tuned` knobs,
 traced, so one compiled batch holds them side by side; "default" is
 `Weights.default()`); --mpc FIELD=VALUE items replace `MPCConfig` fields of the
-harness's controller for every arm. Writes
+harness's controller for every arm, --sim FIELD=VALUE items `sim.SimConfig` fields of
+its loop (`montecarlo.loop_config`). Writes
 benchmarks/results/montecarlo_factors_<plant>_<backend>.json (--tag: a suffix),
 rewritten after every arm: per scenario, setting and arm the success and crash rates
 with 95 % intervals, the failed checks, the crash reasons and the wall time
@@ -43,7 +45,7 @@ from montecarlo_baseline import (  # noqa: E402
     weight_setting,
 )
 
-from dash_jax import montecarlo  # noqa: E402
+from dash_jax import montecarlo, sim  # noqa: E402
 from dash_jax import task as task_lib  # noqa: E402
 
 
@@ -59,6 +61,8 @@ def main(argv=None):
                         help='weight settings: "default" or knob=value,... (task.Weights.tuned)')
     parser.add_argument("--mpc", nargs="*", default=[], metavar="FIELD=VALUE",
                         help="MPCConfig overrides of the harness's controller, every arm")
+    parser.add_argument("--sim", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="sim.SimConfig overrides of the harness's loop, every arm")
     parser.add_argument("--tag", default="", help="suffix of the JSON name")
     parser.add_argument("--save-reports", action="store_true",
                         help="also write each scenario and arm's per-trial report, gzipped, "
@@ -68,10 +72,12 @@ def main(argv=None):
     trials = 2 if args.smoke else args.trials
     args.out = output_dir(args)
     dist = montecarlo.Distributions()
-    config = montecarlo.loop_config(plant_kind=KINDS[args.plant]())
+    sim_options = mpc_overrides(args.sim, sim.SimConfig)
+    config = montecarlo.loop_config(plant_kind=KINDS[args.plant](), **sim_options)
     overrides = mpc_overrides(args.mpc)
     controller = montecarlo.harness_controller(dist, **overrides)
-    out = {"plant": args.plant, "trials": trials, "mpc_options": overrides, "arms": {
+    out = {"plant": args.plant, "trials": trials, "mpc_options": overrides,
+           "sim_options": sim_options, "arms": {
         name: {f: getattr(d, f) for g in montecarlo.FACTOR_GROUPS.values() for f in g}
         for name, d in montecarlo.factor_arms(dist).items() if name in args.arms},
         "knobs": settings, "scenarios": {}}

@@ -273,7 +273,9 @@ def sim_config(args):
         servo_rate=(sim.SERVO_RATE if args.servo_rate is None else args.servo_rate)
         if args.actuator_dynamics else float("inf"),
         rotor_lead=(sim.MOTOR_TIME_CONSTANT if args.actuator_dynamics else 0.0)
-        if args.rotor_lead_ms is None else args.rotor_lead_ms * 1e-3)
+        if args.rotor_lead_ms is None else args.rotor_lead_ms * 1e-3,
+        attitude_filter=(sim.ATTITUDE_FILTER if args.noise and any(args.noise) else 0.0)
+        if args.attitude_filter_ms is None else args.attitude_filter_ms * 1e-3)
 
 
 def _add_sim_options(p, default_duration):
@@ -309,6 +311,11 @@ def _add_sim_options(p, default_duration):
                    help="the inner loop's rotor time constant for its rotor-lag "
                         "compensation [ms] (0: off; default: the documented rotor time "
                         "constant with --actuator-dynamics and in montecarlo, else off)")
+    p.add_argument("--attitude-filter-ms", type=float, default=None,
+                   help="time constant of the flight controller's attitude filter that "
+                        "the attitude loop and the MPC read [ms] (0: the measured "
+                        "attitude; default: sim.ATTITUDE_FILTER with --noise and in "
+                        "montecarlo, else off)")
     p.add_argument("--servo-rate", type=float, default=None,
                    help="vane servo rate limit [rad/s] (with --actuator-dynamics)")
     p.add_argument("--params", default=None, metavar="FILE",
@@ -347,13 +354,17 @@ def _add_sim_options(p, default_duration):
 
 def _montecarlo_config(args):
     """The loop of `montecarlo` and its replays: the command line's, with the harness's
-    rotor-lag compensation (`montecarlo.loop_config`) unless --rotor-lead-ms is given,
-    since the trials' rotors always lag."""
+    rotor-lag compensation and attitude filter (`montecarlo.loop_config`) unless
+    --rotor-lead-ms or --attitude-filter-ms is given, since the trials' rotors always
+    lag and their sensors are noisy."""
     from dash_jax import montecarlo
 
     config = sim_config(args)
+    harness = montecarlo.loop_config()
     if args.rotor_lead_ms is None:
-        config = dataclasses.replace(config, rotor_lead=montecarlo.loop_config().rotor_lead)
+        config = dataclasses.replace(config, rotor_lead=harness.rotor_lead)
+    if args.attitude_filter_ms is None:
+        config = dataclasses.replace(config, attitude_filter=harness.attitude_filter)
     return config
 
 

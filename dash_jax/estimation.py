@@ -1,5 +1,7 @@
-"""Online estimate of the thrust gain: how much acceleration the robot's actuators really
-produce against what the model predicts (offset-free MPC).
+"""Online estimates: the thrust gain, how much acceleration the robot's actuators really
+produce against what the model predicts (offset-free MPC); and the flight controller's
+attitude filter (`fuse_attitude`, a complementary filter of the attitude measurement and
+the gyro), which the simulator runs for the attitude the robot's software reads.
 
 The model maps a command u = [T_p, alpha_1..4] to a body wrench linear in T_p
 (`actuation.control_wrench`), so a robot whose rotors give c times the modelled thrust
@@ -94,6 +96,33 @@ def update_thrust_gain(params: DashParams, terrain: Terrain, gain, x_planned, x_
     return jnp.where(jnp.isfinite(new), new, gain)
 
 
+def fuse_attitude(prior, q_measured, omega_measured, dt: float, time_constant: float):
+    """One step of a complementary attitude filter, the flight controller's estimator
+    that the attitude loop reads (PX4's, on the robot; `sim` models it). Returns
+    (q, q_next): the estimate now, the prior moved towards the measured attitude
+    q_measured (4,) by the fraction k = dt / (time_constant + dt) of their rotation
+    vector (`quat.difference`), and its prediction one step dt [s] on with the gyro's
+    body rate omega_measured (3,) [rad/s] (`quat.integrate`), the next step's prior.
+
+    A low-pass of the attitude measurement and a high-pass of the integrated gyro in
+    one: with white measurement noise sigma_a and gyro noise sigma_g (per sample), the
+    error's variance is about ((sigma_g dt)^2 + k^2 sigma_a^2) / (2 k). The harness's
+    largest noise (0.5 degree, 0.02 rad/s at 5 ms steps) is best at time_constant 0.43 s,
+    0.05 degree; 0.2 s gives 0.06 degree and follows a gyro bias (which the simulated
+    gyro does not have) twice as fast. time_constant 0 (static): the measurement as it
+    is, no filter. A non-finite measurement keeps the prior, a non-finite rate the
+    estimate (the prediction holds still)."""
+    prior = quat.normalize(prior)
+    if time_constant <= 0:
+        q = quat.normalize(q_measured)
+    else:
+        k = dt / (time_constant + dt)
+        q = quat.normalize(quat.retract(prior, k * quat.difference(q_measured, prior)))
+    q = jnp.where(jnp.all(jnp.isfinite(q)), q, prior)
+    q_next = quat.integrate(q, omega_measured, dt)
+    return q, jnp.where(jnp.all(jnp.isfinite(q_next)), q_next, q)
+
+
 def blend_prediction(params: DashParams, terrain: Terrain, x_measured, x_model, weights,
                      ok):
     """A predict-correct filter of the state (a fixed-gain observer): x_measured moved
@@ -108,5 +137,5 @@ def blend_prediction(params: DashParams, terrain: Terrain, x_measured, x_model, 
     return jnp.where(jnp.all(jnp.isfinite(blended)), blended, x_measured)
 
 
-__all__ = ["update_thrust_gain", "blend_prediction", "scaled_control", "in_flight",
+__all__ = ["update_thrust_gain", "fuse_attitude", "blend_prediction", "scaled_control", "in_flight",
            "command_acceleration", "FLIGHT_CLEARANCE", "STEADY_THRUST", "S_FLOOR"]

@@ -129,9 +129,12 @@ def loop_config(**overrides) -> sim.SimConfig:
     """The `sim.SimConfig` of the harness's real loop: the robot's software as it would
     run there, with the inner loop's rotor-lag compensation on (`rotor_lead` =
     `sim.MOTOR_TIME_CONSTANT`, the documented rotor time constant; the trials draw the
-    plant's own). `overrides` replace fields (plant_kind, rotor_lead=0 for the loop
-    without it)."""
-    return sim.SimConfig(**{"rotor_lead": sim.MOTOR_TIME_CONSTANT, **overrides})
+    plant's own) and the flight controller's attitude filter (`attitude_filter` =
+    `sim.ATTITUDE_FILTER`: the attitude loop and the MPC read its estimate, as the
+    robot's software reads PX4's). `overrides` replace fields (plant_kind, rotor_lead=0
+    for the loop without it, attitude_filter=0 for the measured attitude)."""
+    return sim.SimConfig(**{"rotor_lead": sim.MOTOR_TIME_CONSTANT,
+                            "attitude_filter": sim.ATTITUDE_FILTER, **overrides})
 
 
 def harness_controller(dist: Distributions | None = None, **overrides) -> mpc.Controller:

@@ -15,7 +15,10 @@ the CLI sets):
   is told the state's time, so a delay beyond its `max_state_age` is reported stale;
 - sensor noise (5,): Gaussian, on the tangent space, of position [m], attitude [rad],
   velocity [m/s], body rate [rad/s] and leg compression [m]; the attitude loop sees the
-  current attitude and rate (IMU) with the same noise;
+  current attitude and rate (IMU) with the same noise; with `SimConfig.attitude_filter`
+  the attitude both see is the flight controller's estimate instead, a complementary
+  filter of the noisy attitude and gyro (`estimation.fuse_attitude`), as the robot's
+  software reads it from PX4 (`deploy.runtime`);
 - motor time constant [s]: first-order lag of the rotor speed towards the commanded
   speed; the commanded speed is the controller's inversion of its thrust (controller
   parameters) and the thrust produced is the plant's (c1, c2 of the plant);
@@ -45,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dash_jax import actuation, attitude, dynamics, metrics, mpc, plants, state
+from dash_jax import actuation, attitude, dynamics, estimation, metrics, mpc, plants, state
 from dash_jax import task as task_lib
 from dash_jax.plants import Plant
 
@@ -54,6 +57,17 @@ MOTOR_TIME_CONSTANT = actuation.MOTOR_TIME_CONSTANT
 # [rad/s] vane servo slew rate: a standard digital servo turns 60 degrees in 0.1 s.
 SERVO_RATE = np.pi / 3 / 0.1
 NOISE_CHANNELS = ("position", "rotation", "velocity", "body_rate", "leg")
+# [s] time constant of the flight controller's attitude filter (`estimation.fuse_attitude`)
+# in the real loop (`montecarlo.loop_config`, the CLI with sensor noise): near the best
+# for the harness's largest noise (0.43 s), half the time to follow a gyro bias. Against
+# the measured attitude (0.5 degree of white noise at most, as the attitude loop and the
+# MPC read it before), one NVIDIA H200, default distributions, the same seeds, successes
+# / crashes: hop 258 / 34 against 167 / 27 of 400 (124 trials succeed with the filter
+# alone, 33 without it alone, p = 1e-13), traverse 64 / 22 against 33 / 26 of 150 (41
+# against 10, p = 2e-5); with the terminal capture term (`task.Weights` cap 10000)
+# 311 / 14 against 213 / 18 and 60 / 22 against 36 / 27
+# (`benchmarks/results/montecarlo_factors_lcp_af{0.2,0.0}_{gpu,trav_gpu}_gpu.json`).
+ATTITUDE_FILTER = 0.2
 
 
 @jax.tree_util.register_dataclass
@@ -83,7 +97,10 @@ class SimConfig:
     state delay a run may ask for (the length of the state history); rotor_lead [s]:
     the inner loop's estimate of the rotor time constant for its rotor-lag compensation
     (`actuation.speed_lead`; 0, the default of the ideal loop: none, the target speed is
-    sent; the Monte Carlo's `montecarlo.loop_config` sets `MOTOR_TIME_CONSTANT`).
+    sent; the Monte Carlo's `montecarlo.loop_config` sets `MOTOR_TIME_CONSTANT`);
+    attitude_filter [s]: the time constant of the flight controller's attitude estimate
+    (`estimation.fuse_attitude`) that the attitude loop and the MPC read in place of
+    the measured attitude (0: the measurement, white noise and all).
 
     Defaults of `conditions()` (the ideal loop; `MOTOR_TIME_CONSTANT` and `SERVO_RATE`
     are the documented values of a real one): actuation_latency 0 s, state_delay 0 s,
@@ -96,6 +113,7 @@ class SimConfig:
     plant_kind: object = plants.LCPPlant()
     max_state_delay: float = 0.05
     rotor_lead: float = 0.0
+    attitude_filter: float = 0.0
     actuation_latency: float = 0.0
     state_delay: float = 0.0
     noise: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
@@ -108,6 +126,9 @@ class SimConfig:
         if not (np.isfinite(self.rotor_lead) and self.rotor_lead >= 0):
             raise ValueError(f"SimConfig.rotor_lead must be a finite time constant >= 0 s, "
                              f"got {self.rotor_lead!r}")
+        if not (np.isfinite(self.attitude_filter) and self.attitude_filter >= 0):
+            raise ValueError(f"SimConfig.attitude_filter must be a finite time constant "
+                             f">= 0 s, got {self.attitude_filter!r}")
         if not self.max_state_delay >= 0:
             raise ValueError(f"SimConfig.max_state_delay must be >= 0, got "
                              f"{self.max_state_delay!r}")
@@ -165,12 +186,15 @@ class Actuators(NamedTuple):
     """What the actuators are doing: motor_speed [rad/s] (equal speeds) and vanes (4,)
     [rad] (servo positions); speed_estimate [rad/s]: the inner loop's model of the
     rotor speed (`actuation.speed_lead`); speed_command [rad/s]: the speed the inner
-    loop last sent to the ESCs (what a robot's log records; None before the first)."""
+    loop last sent to the ESCs (what a robot's log records; None before the first);
+    attitude_prior (4,): the flight controller's attitude estimate predicted to the
+    current step (`estimation.fuse_attitude`; None: no filter, the measurement)."""
 
     motor_speed: jnp.ndarray
     vanes: jnp.ndarray
     speed_estimate: jnp.ndarray
     speed_command: jnp.ndarray = None
+    attitude_prior: jnp.ndarray = None
 
 
 class Carry(NamedTuple):
@@ -180,6 +204,7 @@ class Carry(NamedTuple):
     controller: mpc.ControllerState
     command: mpc.Command  # the one the actuators follow
     key: jnp.ndarray
+    attitudes: jnp.ndarray  # [D+1, 4] the attitude estimates of the history's states
 
 
 class TickLog(NamedTuple):
@@ -241,7 +266,7 @@ def actuate(task: task_lib.Task, pl: Plant, cond: Conditions, act: Actuators,
     vanes = act.vanes + step
     thrust = actuation.propeller_thrust(pl.params, jnp.stack([speed, speed]))
     return jnp.concatenate([thrust[None], vanes]), Actuators(speed, vanes, estimate,
-                                                             speed_cmd)
+                                                             speed_cmd, act.attitude_prior)
 
 
 def _delayed(history, cond: Conditions, config: SimConfig):
@@ -251,23 +276,57 @@ def _delayed(history, cond: Conditions, config: SimConfig):
     return history[k], k * config.plant_dt
 
 
-def control(controller: mpc.Controller, config: SimConfig, task, cond: Conditions,
-            history, cstate, key, t):
-    """The MPC's part of a tick: the delayed, noisy state into `Controller.step`.
-    Returns (Command, ControllerState, ControlInfo, key, key for the substeps)."""
-    key, sub, inner = jax.random.split(key, 3)
+def observe(config: SimConfig, cond: Conditions, history, attitudes, key):
+    """(the state the MPC is given, its age [s]): the history's state `state_delay` old
+    (`_delayed`), measured with the noise, its attitude the estimate of `attitudes` of
+    the same age where the attitude filter is on (attitudes None: the measurement)."""
     x_seen, age = _delayed(history, cond, config)
-    y = measure(x_seen, sub, cond.noise)
+    y = measure(x_seen, key, cond.noise)
+    if config.attitude_filter > 0 and attitudes is not None:
+        y = state.replace(y, quaternion=_delayed(attitudes, cond, config)[0])
+    return y, age
+
+
+def control(controller: mpc.Controller, config: SimConfig, task, cond: Conditions,
+            history, cstate, key, t, attitudes=None):
+    """The MPC's part of a tick: the delayed, noisy state into `Controller.step` (its
+    attitude the estimate of `attitudes` [D+1, 4] of the same age, with the attitude
+    filter on). Returns (Command, ControllerState, ControlInfo, key, key for the
+    substeps)."""
+    key, sub, inner = jax.random.split(key, 3)
+    y, age = observe(config, cond, history, attitudes, sub)
     command, cstate, info = controller.step(task, y, t, cstate, t - age)
     return command, cstate, info, key, inner
 
 
 def actuate_measured(task, pl: Plant, cond: Conditions, act: Actuators, cmd, x, key,
                      config: SimConfig):
-    """`actuate` on the IMU's noisy view of x; returns (u, Actuators, key)."""
+    """`actuate` on the IMU's noisy view of x, its attitude the flight controller's
+    estimate where `SimConfig.attitude_filter` is on (the Actuators' attitude_prior
+    then moves on a step); returns (u, Actuators, key)."""
     key, sub = jax.random.split(key)
-    u, act = actuate(task, pl, cond, act, cmd, measure(x, sub, cond.noise), config)
+    y = measure(x, sub, cond.noise)
+    if config.attitude_filter > 0 and act.attitude_prior is not None:
+        q, prior = estimation.fuse_attitude(act.attitude_prior, state.quaternion(y),
+                                            state.body_rate(y), config.plant_dt,
+                                            config.attitude_filter)
+        y = state.replace(y, quaternion=q)
+        act = act._replace(attitude_prior=prior)
+    u, act = actuate(task, pl, cond, act, cmd, y, config)
     return u, act, key
+
+
+def _attitude_seen(config: SimConfig, act: Actuators, x):
+    """(4,) the attitude estimate of state x for the history: the filter's prior for
+    x's step, or x's own attitude without the filter (unread then)."""
+    if config.attitude_filter > 0 and act.attitude_prior is not None:
+        return act.attitude_prior
+    return state.quaternion(x)
+
+
+def _push(history, row):
+    """history [D+1, ...] with row in front, the oldest dropped."""
+    return jnp.concatenate([row[None], history[:-1]], axis=0)
 
 
 def make_tick(controller: mpc.Controller, config: SimConfig):
@@ -278,35 +337,39 @@ def make_tick(controller: mpc.Controller, config: SimConfig):
     kind = config.plant_kind
 
     def substep(pl: Plant, task, cond, carry, inputs):
-        pstate, history, act, key = carry
+        pstate, history, attitudes, act, key = carry
         cmd, t = inputs
         u, act, key = actuate_measured(task, pl, cond, act, cmd, kind.observe(pstate), key,
                                        config)
         pstate, out = kind.step(pl, pstate, u, pdt)
         pstate = kind.add_velocity(pstate, plants.pushes_due(pl, t, pdt))
         x_next = kind.observe(pstate)
-        history = jnp.concatenate([x_next[None], history[:-1]], axis=0)
-        return (pstate, history, act, key), (x_next, u[0], u[1:], out.mode, out.status,
-                                              out.body_clearance, act.speed_command)
+        history = _push(history, x_next)
+        attitudes = _push(attitudes, _attitude_seen(config, act, x_next))
+        return (pstate, history, attitudes, act, key), (x_next, u[0], u[1:], out.mode,
+                                                        out.status, out.body_clearance,
+                                                        act.speed_command)
 
     def tick(pl: Plant, task: task_lib.Task, cond: Conditions, carry: Carry, t):
         command, cstate, info, key, inner = control(controller, config, task, cond,
                                                     carry.history, carry.controller,
-                                                    carry.key, t)
+                                                    carry.key, t, carry.attitudes)
         times = t + pdt * jnp.arange(n, dtype=carry.history.dtype)
         hold = times - t < cond.actuation_latency - 1e-9
         cmds = jax.tree.map(lambda old, new: jnp.where(
             hold.reshape((n,) + (1,) * old.ndim), old[None], new[None]), carry.command,
             command)
-        (pstate, history, act, _), (X, thrust, vanes, mode, sstat, clear, speed) = \
-            jax.lax.scan(lambda c, inp: substep(pl, task, cond, c, inp),
-                         (carry.plant, carry.history, carry.actuators, inner), (cmds, times))
+        (pstate, history, attitudes, act, _), (X, thrust, vanes, mode, sstat, clear,
+                                                speed) = jax.lax.scan(
+            lambda c, inp: substep(pl, task, cond, c, inp),
+            (carry.plant, carry.history, carry.attitudes, carry.actuators, inner),
+            (cmds, times))
         # the plant's clearance: its own geometry (parameters), the task's obstacles
         g = jax.vmap(lambda xk: task_lib.keep_out(pl.params, task.obstacles, xk))(X)
         log = TickLog(X, thrust, vanes, mode, sstat, clear, info.status, info.solver_status,
                       info.iterations, info.cost, info.contact, g, speed,
                       info.thrust_gain)
-        return Carry(pstate, history, act, cstate, command, key), log
+        return Carry(pstate, history, act, cstate, command, key, attitudes), log
 
     return tick
 
@@ -327,8 +390,10 @@ def make_host_tick(controller: mpc.Controller, config: SimConfig):
     def tick(pl: Plant, task: task_lib.Task, cond: Conditions, carry: Carry, t):
         t = float(t)
         command, cstate, info, key, inner = jit_control(task, cond, carry.history,
-                                                        carry.controller, carry.key, t)
+                                                        carry.controller, carry.key, t,
+                                                        carry.attitudes)
         pstate, act, history = carry.plant, carry.actuators, np.asarray(carry.history)
+        attitudes = np.asarray(carry.attitudes)
         rows = []
         for i in range(n):
             ti = t + i * pdt
@@ -338,6 +403,8 @@ def make_host_tick(controller: mpc.Controller, config: SimConfig):
             pstate = kind.add_velocity(pstate, np.asarray(plants.pushes_due(pl, ti, pdt)))
             x_next = np.asarray(kind.observe(pstate))
             history = np.concatenate([x_next[None], history[:-1]], axis=0)
+            attitudes = np.concatenate([np.asarray(_attitude_seen(config, act, x_next))[None],
+                                        attitudes[:-1]], axis=0)
             rows.append((x_next, float(u[0]), np.asarray(u[1:]), int(out.mode),
                          int(out.status), float(out.body_clearance),
                          float(act.speed_command)))
@@ -347,7 +414,8 @@ def make_host_tick(controller: mpc.Controller, config: SimConfig):
                       info.iterations, info.cost, info.contact,
                       keep_out(pl.params, task.obstacles, jnp.asarray(X)), speed,
                       info.thrust_gain)
-        return Carry(pstate, jnp.asarray(history), act, cstate, command, key), log
+        return Carry(pstate, jnp.asarray(history), act, cstate, command, key,
+                     jnp.asarray(attitudes)), log
 
     return tick
 
@@ -379,11 +447,14 @@ def initial_carry(controller: mpc.Controller, config: SimConfig, task: task_lib.
     actuators at the controller's first command, a cold controller."""
     x0 = jnp.asarray(x0)
     cstate, command = _controller_start(controller)(task, x0)
+    q0 = state.quaternion(x0)
     act = Actuators(command.motor_speeds[0], command.vane_angles,
-                    command.motor_speeds[0], command.motor_speeds[0])
+                    command.motor_speeds[0], command.motor_speeds[0], q0)
     history = jnp.tile(x0[None], (config.delay_steps() + 1, 1))
+    attitudes = jnp.tile(q0[None], (config.delay_steps() + 1, 1))
     key = seed if not isinstance(seed, int) else jax.random.PRNGKey(seed)
-    return Carry(config.plant_kind.init(pl, x0), history, act, cstate, command, key)
+    return Carry(config.plant_kind.init(pl, x0), history, act, cstate, command, key,
+                 attitudes)
 
 
 def make_run(controller: mpc.Controller, config: SimConfig, ticks: int):

@@ -78,8 +78,19 @@ class Weights:
     differs by one trial: the batches were composed differently, and the closed loop
     turns rounding into another trajectory). At 3000, traverse seeds 0 to 23 gave
     6 / 5 against 6 / 6, keep-out violations 5 against 7
-    (`montecarlo_factors_lcp_cap3000_traverse_cpu.json`): 3000 wants its own large run
-    on every scenario before it becomes the default.
+    (`montecarlo_factors_lcp_cap3000_traverse_cpu.json`). The large run, with the
+    harness's attitude filter (`sim.ATTITUDE_FILTER`), one NVIDIA H100, the three
+    settings in one compiled batch, successes / crashes: hop, of 400, 261 / 29 without
+    the term, 301 / 24 at 3000 (71 successes with it alone, 31 without it alone,
+    p = 1e-4; crashes p = 0.47), 313 / 13 at 10000 (p = 6e-7; crashes 5 against 21,
+    p = 0.003); traverse, of 150, 53 / 25, 56 / 19 and 53 / 23, keep-out violations 20,
+    27 and 33 (3000: 26 trials violate with it alone, 19 without it alone, p = 0.37;
+    10000: 25 against 12, p = 0.047)
+    (`benchmarks/results/montecarlo_factors_lcp_af_caps_{gpu,trav_gpu}_gpu.json`, made by
+    `python benchmarks/montecarlo_factors.py --trials 400 --scenarios hop --arms all
+    --knobs default cap=3000 cap=10000 --batch 1200`, then `--trials 150 --scenarios
+    traverse --batch 450`). Still off: it buys hop's re-centring with traverse's
+    keep-out margin, and the traverse's check is one the issue allows no violation of.
     """
 
     state: jnp.ndarray

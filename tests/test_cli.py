@@ -33,6 +33,12 @@ def test_defaults_come_from_the_configs():
     assert cli._montecarlo_config(args).rotor_lead == montecarlo.loop_config().rotor_lead
     assert cli.sim_config(_parsed(["hop", "--actuator-dynamics"])).rotor_lead == (
         sim.MOTOR_TIME_CONSTANT)
+    # the attitude filter: off in the ideal loop, on with sensor noise and in montecarlo
+    assert cli.sim_config(_parsed(["hop"])).attitude_filter == 0.0
+    noisy = _parsed(["hop", "--noise", "0", "0.01", "0", "0", "0"])
+    assert cli.sim_config(noisy).attitude_filter == sim.ATTITUDE_FILTER > 0
+    assert (cli._montecarlo_config(args).attitude_filter
+            == montecarlo.loop_config().attitude_filter == sim.ATTITUDE_FILTER)
 
 
 def test_controller_and_loop_options_override():
@@ -43,6 +49,10 @@ def test_controller_and_loop_options_override():
     assert (config.compensate_delay, config.actuation_latency, config.iterations) == (
         False, pytest.approx(0.005), 3)
     assert cli._montecarlo_config(args).rotor_lead == 0.0
+    filtered = _parsed(["montecarlo", "hop", "--attitude-filter-ms", "0"])
+    assert cli._montecarlo_config(filtered).attitude_filter == 0.0
+    with pytest.raises(ValueError, match="attitude_filter"):
+        cli.sim_config(_parsed(["hop", "--attitude-filter-ms", "-5"]))
     with pytest.raises(ValueError, match="actuation_latency"):
         cli.mpc_config(_parsed(["hop", "--latency-estimate-ms", "40"]))
 

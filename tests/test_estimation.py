@@ -1,12 +1,13 @@
 """The thrust gain estimate: converges to a robot's true gain in flight, and holds still
-where the prediction error is not the gain's (stance, a thrust step, unusable input)."""
+where the prediction error is not the gain's (stance, a thrust step, unusable input); the
+flight controller's attitude filter follows the gyro and removes the attitude noise."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dash_jax import contact, dynamics, estimation, state, terrain
+from dash_jax import contact, dynamics, estimation, quat, state, terrain
 
 DT = 0.03
 LIMITS = (0.8, 1.25)
@@ -112,3 +113,57 @@ def test_blend_moves_the_measurement_towards_the_model_in_flight_only(params):
     for out in keep:
         np.testing.assert_array_equal(np.asarray(out), np.asarray(measured))
     np.testing.assert_array_equal(np.asarray(keep_stance), np.asarray(standing))
+
+
+@pytest.fixture(scope="module")
+def fuse():
+    return jax.jit(estimation.fuse_attitude, static_argnums=(3, 4))
+
+
+def test_attitude_filter_follows_the_gyro_and_removes_attitude_noise(fuse):
+    """A body turning at a constant rate, measured with white attitude and gyro noise:
+    the filter's error is the predicted ((sigma_g dt)^2 + k^2 sigma_a^2) / (2 k) within
+    25 % and under a fifth of the measurement's; without noise it tracks exactly, and a
+    wrong start decays as (1 - k)^n."""
+    dt, tau, sigma_a, sigma_g = 0.005, 0.2, np.radians(0.5), 0.02
+    k = dt / (tau + dt)
+    omega = jnp.array([0.3, -0.5, 1.0])
+    rng = np.random.default_rng(0)
+    q_true = jnp.array([1.0, 0.0, 0.0, 0.0])
+    prior = q_true
+    errors = []
+    for i in range(1500):
+        q_meas = quat.retract(q_true, jnp.asarray(rng.normal(size=3) * sigma_a))
+        w_meas = omega + jnp.asarray(rng.normal(size=3) * sigma_g)
+        q, prior = fuse(prior, q_meas, w_meas, dt, tau)
+        if i >= 300:
+            errors.append(np.asarray(quat.difference(q, q_true)))
+        q_true = quat.integrate(q_true, omega, dt)
+    std = float(np.sqrt(np.mean(np.square(errors))))
+    predicted = np.sqrt(((sigma_g * dt) ** 2 + k ** 2 * sigma_a ** 2) / (2 * k))
+    assert std == pytest.approx(predicted, rel=0.25)
+    assert std < 0.2 * sigma_a
+
+    start = quat.from_axis_angle(jnp.array([1.0, 0.0, 0.0]), 0.2)
+    prior, q_true = start, jnp.array([1.0, 0.0, 0.0, 0.0])
+    for _ in range(40):
+        q, prior = fuse(prior, q_true, omega, dt, tau)
+        q_true = quat.integrate(q_true, omega, dt)
+    left = float(np.linalg.norm(quat.difference(prior, q_true)))
+    assert left == pytest.approx(0.2 * (1 - k) ** 40, rel=1e-3)
+
+
+def test_attitude_filter_off_and_unusable_inputs(fuse):
+    """time_constant 0 gives the measurement; a NaN attitude keeps the prior and a NaN
+    rate holds the estimate, so no NaN reaches the attitude loop."""
+    prior = quat.from_axis_angle(jnp.array([0.0, 1.0, 0.0]), 0.1)
+    q_meas = quat.from_axis_angle(jnp.array([1.0, 0.0, 0.0]), 0.05)
+    omega = jnp.array([0.0, 0.0, 1.0])
+    q, _ = fuse(prior, q_meas, omega, 0.005, 0.0)
+    np.testing.assert_allclose(q, q_meas, atol=1e-15)
+    q, nxt = fuse(prior, jnp.full(4, jnp.nan), omega, 0.005, 0.2)
+    np.testing.assert_allclose(q, prior, atol=1e-15)
+    assert np.all(np.isfinite(nxt))
+    q, nxt = fuse(prior, q_meas, jnp.full(3, jnp.nan), 0.005, 0.2)
+    assert np.all(np.isfinite(q))
+    np.testing.assert_allclose(nxt, q, atol=1e-15)

@@ -181,6 +181,52 @@ def test_noise_has_the_requested_levels():
     np.testing.assert_allclose(std, expected, rtol=0.06)
 
 
+def test_attitude_filter_feeds_the_attitude_loop_and_the_mpc(params):
+    """With `SimConfig.attitude_filter` on, the attitude loop reads the flight
+    controller's estimate: at a fixed state measured with 0.5 degree of attitude noise
+    the estimate's error is under a fifth of it (the measurement's own without the
+    filter); the MPC's state takes its attitude from the estimates' history, at the
+    state delay's row, and its other parts from the measured state."""
+    sc = scenarios.hover(params)
+    sigma = np.radians(0.5)
+    noise = np.array([0.0, sigma, 0.0, 0.0, 0.0])
+    cond = sim.Conditions(np.asarray(0.0), np.asarray(0.01), noise, np.asarray(0.0),
+                          np.asarray(np.inf))
+    weight = float(params.total_mass * params.gravity)
+    cmd = mpc.Command(jnp.asarray(weight), jnp.zeros(4), jnp.zeros(2), jnp.zeros(2),
+                      jnp.array([1.0, 0, 0, 0]), jnp.zeros(3))
+    x = state.make_state((0.0, 0.0, 1.0), quaternion=quat.from_axis_angle(
+        jnp.array([1.0, 1.0, 0.0]), 0.1))
+
+    def errors(tau):
+        config = sim.SimConfig(attitude_filter=tau)
+        step = jax.jit(lambda act, key: sim.actuate_measured(sc.task, sc.plant, cond, act,
+                                                             cmd, x, key, config))
+        act = sim.Actuators(jnp.asarray(0.0), jnp.zeros(4), jnp.asarray(0.0), None,
+                            state.quaternion(x))
+        key, out = jax.random.PRNGKey(1), []
+        for _ in range(400):
+            _, act, key = step(act, key)
+            out.append(np.asarray(quat.difference(act.attitude_prior, state.quaternion(x))))
+        return np.sqrt(np.mean(np.square(out[100:])))
+
+    assert errors(0.0) == 0.0  # no filter: the prior is never used, never moved
+    assert errors(0.2) < 0.2 * sigma
+
+    config = sim.SimConfig(attitude_filter=0.2)
+    history = jnp.stack([state.replace(x, position=jnp.array([0.0, 0.0, z]))
+                         for z in (1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8, 1.9, 2.0)])
+    attitudes = jnp.stack([quat.from_axis_angle(jnp.array([0.0, 0.0, 1.0]), a)
+                           for a in np.linspace(0.0, 0.5, history.shape[0])])
+    y, age = sim.observe(config, cond, history, attitudes, jax.random.PRNGKey(2))
+    assert float(age) == pytest.approx(0.01)
+    np.testing.assert_allclose(y[:3], history[2, :3], atol=1e-12)
+    np.testing.assert_allclose(state.quaternion(y), attitudes[2], atol=1e-12)
+    y0, _ = sim.observe(sim.SimConfig(), cond, history, attitudes, jax.random.PRNGKey(2))
+    rot = quat.difference(state.quaternion(y0), state.quaternion(history[2]))
+    assert 0.0 < float(np.linalg.norm(rot)) < 5 * sigma
+
+
 def test_actuators_lag_and_slew_with_the_plants_coefficients(params):
     """Rotors follow the commanded speed with the first-order lag, the thrust is the
     plant's (c1, c2), and the vanes move at most servo_rate dt per step; the speed
