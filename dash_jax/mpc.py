@@ -119,7 +119,21 @@ class MPCConfig:
     rho is the gradient relaxation of Sec. V-C); al_penalty: keep-out penalty;
     keep_out_margin [m]: the plan keeps this much farther from every obstacle than its
     radius alpha, because the augmented Lagrangian enforces the constraint only
-    approximately within a tick and the plant runs between the knots;
+    approximately within a tick, the plant runs between the knots and the real loop
+    tracks the plan with an error. 0.08 by default: against 0.05, traverse, 150 trials
+    of the default distributions with the attitude filter, one NVIDIA H100, successes /
+    crashes 67 / 17 against 53 / 25, keep-out violations 10 against 20 (seed by seed
+    successes 31 / 17, p = 0.06; violations 6 / 16, p = 0.05), and with the capture
+    term (`task.Weights` cap 3000, 10000) violations 10 against 27 and 14 against 33
+    (p = 0.002, 0.001) (`benchmarks/results/montecarlo_factors_lcp_af_caps_kom08_trav_gpu_gpu.json`
+    against `montecarlo_factors_lcp_af_caps_trav_gpu_gpu.json`, made by `python
+    benchmarks/montecarlo_factors.py --trials 150 --scenarios traverse --arms all
+    --knobs default cap=3000 cap=10000 --batch 450 --mpc keep_out_margin=0.08`); the
+    ideal-loop traverse passes every check with it (8 hops before the strip, 10 after,
+    0.855 s of flight over it, the body 0.063 m clear of the keep-out against 0.034;
+    `benchmarks/results/scenarios_lcp_keep_out_margin0.08_cpu.json`, made by `python
+    benchmarks/scenarios.py --only traverse --mpc keep_out_margin=0.08` before the
+    change);
     violation_tolerance [m]: violation of the true radius by the plan reported as
     INFEASIBLE; max_reference_distance [m]: the reference governor; max_state_age [s];
     fallback_descent [m/s^2]: downward acceleration of the fallback command;
@@ -278,7 +292,7 @@ class MPCConfig:
     line_search: tuple = (1.0, 0.5, 0.25, 0.1)
     contact: contact.ContactConfig = contact.ContactConfig(rho=1e-2)
     al_penalty: float = 1e3
-    keep_out_margin: float = 0.05
+    keep_out_margin: float = 0.08
     violation_tolerance: float = 0.02
     max_reference_distance: float = 1.0
     max_state_age: float = 0.1
