@@ -274,7 +274,7 @@ def sim_config(args):
         if args.actuator_dynamics else float("inf"),
         rotor_lead=(sim.MOTOR_TIME_CONSTANT if args.actuator_dynamics else 0.0)
         if args.rotor_lead_ms is None else args.rotor_lead_ms * 1e-3,
-        attitude_filter=(sim.ATTITUDE_FILTER if args.noise and any(args.noise) else 0.0)
+        attitude_filter=sim.attitude_filter_for(args.noise or ())
         if args.attitude_filter_ms is None else args.attitude_filter_ms * 1e-3)
 
 

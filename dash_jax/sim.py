@@ -70,6 +70,13 @@ NOISE_CHANNELS = ("position", "rotation", "velocity", "body_rate", "leg")
 ATTITUDE_FILTER = 0.2
 
 
+def attitude_filter_for(noise) -> float:
+    """[s] the attitude filter's time constant of a loop with sensor noise (5,): the
+    robot's (`ATTITUDE_FILTER`) where any channel is noisy, none (0) in the ideal loop,
+    whose measurement is the truth. The CLI and the SITL emulator's PX4 use it."""
+    return ATTITUDE_FILTER if any(float(v) > 0 for v in noise) else 0.0
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Conditions:
@@ -625,8 +632,9 @@ def result_from_logs(stack: TickLog, task: task_lib.Task, pl: Plant, config: Sim
 
 
 __all__ = ["SimConfig", "Conditions", "check_conditions", "Actuators", "Carry", "TickLog",
-           "SimResult", "simulate", "result_from_logs", "make_tick", "make_run",
-           "make_host_tick", "initial_carry", "prepare", "measure", "actuate", "control",
+           "SimResult", "simulate", "attitude_filter_for", "ATTITUDE_FILTER",
+           "result_from_logs", "make_tick", "make_run", "make_host_tick", "initial_carry",
+           "prepare", "measure", "observe", "actuate", "control",
            "traces", "obstacle_zones",
            "actuate_measured",
            "MOTOR_TIME_CONSTANT", "SERVO_RATE", "NOISE_CHANNELS"]

@@ -361,7 +361,8 @@ def flight(emulators, standing):
     ("attitude_rate", -1.0), ("heartbeat_rate", 0.0), ("motor_time_constant", -0.01),
     ("servo_rate", 0.0), ("offboard_loss_timeout", 0.0), ("noise", (0.0,) * 4),
     ("noise", (0.0, -1.0, 0.0, 0.0, 0.0)), ("fault_after", -1.0), ("drop_mocap", 1.5),
-    ("mocap_delay", -0.1), ("seed", -1), ("duration", 0.0)])
+    ("mocap_delay", -0.1), ("seed", -1), ("duration", 0.0), ("attitude_filter", -0.1),
+    ("attitude_filter", float("nan"))])
 def test_config_rejects_bad_field(field, value):
     with pytest.raises(ValueError, match=f"SitlConfig.{field}"):
         sitl.SitlConfig(**{field: value})
@@ -385,12 +386,47 @@ def test_options_build_the_config():
                               "--fault-after", "0.5", "--seed", "7", "--noise", "0.01",
                               "0.02", "0.03", "0.04", "0.05", "--plant-dt", "0.004",
                               "--attitude-rate", "100", "--mocap-rate", "120",
-                              "--offboard-loss-timeout", "0.4"])
+                              "--offboard-loss-timeout", "0.4", "--attitude-filter-ms",
+                              "100"])
     assert sitl.config_from_args(args) == sitl.SitlConfig(
         scenario="traverse", plant="mujoco", duration=3.0, out="o", leg_sensor=True,
         drop_mocap=0.25, mocap_delay=0.04, nan_mocap=True, stop_heartbeat=True,
         fault_after=0.5, seed=7, noise=(0.01, 0.02, 0.03, 0.04, 0.05), plant_dt=0.004,
-        attitude_rate=100.0, mocap_rate=120.0, offboard_loss_timeout=0.4)
+        attitude_rate=100.0, mocap_rate=120.0, offboard_loss_timeout=0.4,
+        attitude_filter=0.1)
+    # PX4's attitude filter: off without noise, the simulator's with it, or as given
+    assert sitl.SitlConfig().attitude_time_constant == 0.0
+    noisy = sitl.SitlConfig(noise=(0.0, 0.01, 0.0, 0.0, 0.0))
+    assert noisy.attitude_time_constant == sim.ATTITUDE_FILTER > 0
+    assert sitl.config_from_args(args).attitude_time_constant == 0.1
+
+
+def test_px4_sends_its_filtered_attitude():
+    """With attitude noise the attitude PX4 sends is the filter's estimate, under a fifth
+    of the measurement's error at a fixed state; with the filter off it is the
+    measurement itself."""
+    import types
+
+    sigma = math.radians(0.5)
+    x = np.asarray(state.make_state((0.0, 0.0, 1.0), quat.from_axis_angle([1.0, 1.0, 0], 0.1)))
+    errors = {}
+    for tau in (None, 0.0):
+        config = sitl.SitlConfig(noise=(0.0, sigma, 0.0, 0.02, 0.0), attitude_filter=tau)
+        px4 = types.SimpleNamespace(config=config, _fuse_jit=sitl.attitude_filter(config),
+                                    attitude_prior=x[state.QUATERNION].copy())
+        rng, out = np.random.default_rng(4), []
+        for _ in range(400):
+            y = sitl.measure(x, config.noise, rng)
+            sent = sitl.Emulator._px4_view(px4, y)
+            if tau == 0.0:
+                np.testing.assert_array_equal(sent, y)
+            np.testing.assert_array_equal(np.delete(sent, state.QUATERNION),
+                                          np.delete(y, state.QUATERNION))
+            out.append(np.asarray(quat.difference(sent[state.QUATERNION],
+                                                  x[state.QUATERNION])))
+        errors[tau] = float(np.sqrt(np.mean(np.square(out[100:]))))
+    assert errors[0.0] == pytest.approx(sigma, rel=0.15)
+    assert errors[None] < 0.2 * sigma
 
 
 def test_measure_draws_each_channel_alone():

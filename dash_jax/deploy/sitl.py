@@ -44,7 +44,10 @@ What it emulates:
   numpy like `sim.measure` (position, body rotation vector, velocity, body rate, leg),
   independently for the PX4 side (one draw per plant step that sends anything, shared by
   attitude, gyro and leg) and for the mocap side (one per ODOMETRY); the accelerometer is
-  exact (no noise channel for it).
+  exact (no noise channel for it). The attitude sent is PX4's estimate: the complementary
+  filter the simulator's loop runs (`estimation.fuse_attitude` at attitude_rate, time
+  constant `attitude_filter`, by default `sim.attitude_filter_for(noise)`: on with any
+  noise, off without), so the deploy side reads what the Monte Carlo's controller reads.
 - modes (PX4 v1.13, simplified): MANUAL at boot, OFFBOARD, AUTO.LAND. MAV_CMD_DO_SET_MODE
   (param1 base mode with CUSTOM_MODE_ENABLED, param2 main mode, param3 sub mode) to
   MANUAL or AUTO.LAND is accepted, to OFFBOARD only with a live setpoint stream: a
@@ -97,9 +100,10 @@ What it emulates:
   sitl_actuators.npz and sitl_events.json (events, summary and the scenario's
   `scenarios.evaluate` metrics).
 
-What it does not emulate: PX4's estimator (the attitude sent is the true one plus
-noise), its attitude and rate controllers and mixer beyond the pass-through of group 3,
-RC input, parameters, missions, MAVLink routing between the links, other commands and
+What it does not emulate: PX4's estimator beyond that attitude filter (no gyro bias,
+no EKF of position and velocity: the mocap side sends the truth plus noise), its
+attitude and rate controllers and mixer beyond the pass-through of group 3, RC input,
+parameters, missions, MAVLink routing between the links, other commands and
 messages (SET_MODE, COMMAND_INT, arming checks, the force-disarm code), the coaxial yaw
 moment of unequal rotor speeds, ESC idle and desync, servo backlash, mocap occlusion,
 and time synchronisation (TIMESYNC): the boot clock is the emulator's own. The plant
@@ -124,7 +128,18 @@ import jax.numpy as jnp
 import numpy as np
 from pymavlink import mavutil
 
-from dash_jax import actuation, attitude, dynamics, mpc, plants, quat, scenarios, sim, state
+from dash_jax import (
+    actuation,
+    attitude,
+    dynamics,
+    estimation,
+    mpc,
+    plants,
+    quat,
+    scenarios,
+    sim,
+    state,
+)
 from dash_jax.contact import StepStatus
 from dash_jax.deploy import protocol
 from dash_jax.params import DashParams
@@ -166,7 +181,8 @@ class SitlConfig:
     after the first arming in OFFBOARD; drop_mocap: probability in [0, 1]; mocap_delay
     [s]; nan_mocap, stop_heartbeat: faults on or off; seed: noise and drops; duration
     [s] of wall clock (None: until `Emulator.stop`); out: folder of the result files
-    (None: none written).
+    (None: none written); attitude_filter [s]: PX4's attitude filter's time constant
+    (None: `sim.attitude_filter_for(noise)`; 0: the measured attitude is sent).
     """
 
     scenario: str = "hop"
@@ -190,6 +206,7 @@ class SitlConfig:
     seed: int = 0
     duration: float | None = None
     out: str | None = None
+    attitude_filter: float | None = None
 
     def __post_init__(self):
         def need(ok, name, rule):
@@ -234,6 +251,16 @@ class SitlConfig:
         need(self.duration is None or _positive(self.duration), "duration",
              "None or a positive number of seconds")
         need(self.out is None or isinstance(self.out, str), "out", "None or a folder path")
+        need(self.attitude_filter is None or (_finite(self.attitude_filter)
+                                               and self.attitude_filter >= 0),
+             "attitude_filter", "None or a finite time constant >= 0 s")
+
+    @property
+    def attitude_time_constant(self) -> float:
+        """[s] the attitude filter's time constant in use (0: none)."""
+        if self.attitude_filter is None:
+            return sim.attitude_filter_for(self.noise)
+        return float(self.attitude_filter)
 
     @property
     def faults(self) -> bool:
@@ -321,6 +348,14 @@ _retract = jax.jit(state.retract)
 _body_vector = jax.jit(lambda q, v: quat.rotate(quat.conjugate(quat.normalize(q)), v))
 
 
+def attitude_filter(config: SitlConfig):
+    """PX4's attitude filter, jitted: (prior, q measured, body rate measured) -> (q,
+    next prior) of `estimation.fuse_attitude` at the IMU period 1 / attitude_rate and
+    the config's `attitude_time_constant`."""
+    dt, tau = 1.0 / config.attitude_rate, config.attitude_time_constant
+    return jax.jit(lambda prior, q, w: estimation.fuse_attitude(prior, q, w, dt, tau))
+
+
 def measure(x, noise, rng: np.random.Generator):
     """A noisy copy of x (15,) (numpy): `sim.measure`'s channels and law, x (+) d with
     d (14,) Gaussian of standard deviations noise (5,) = (position [m], body rotation
@@ -398,10 +433,13 @@ class Emulator:
             self._actuate_jit = jax.jit(actuate)
         self._land_jit = jax.jit(lambda x, speeds: land_command(params, self.gains, x, speeds))
         self._traces_jit = jax.jit(lambda X, t: sim.traces(params, self.scenario.task, X, t))
+        self._fuse_jit = attitude_filter(config)
         # compile (and for MuJoCo load the model) now, not in the first real-time step
         self._physics(self._init_pstate(), np.zeros(2), np.zeros(4),
                       np.full(2, protocol.PWM_CENTER), np.zeros(4), False)
         jax.block_until_ready(self._land_jit(jnp.asarray(self.x0), jnp.zeros(2, self.dtype)))
+        q0 = self.x0[state.QUATERNION]
+        jax.block_until_ready(self._fuse_jit(q0, q0, np.zeros(3, self.dtype)))
         measure(self.x0, (1e-3,) * 5, np.random.default_rng(0))  # the noise's retract
         _body_vector(self.x0[state.QUATERNION], np.zeros(3, self.dtype))  # the IMU's
         self.px4 = connect(config.px4_url, protocol.PX4_COMPONENT)
@@ -441,6 +479,7 @@ class Emulator:
         self.fault_started = False
         self.disarmed_at: float | None = None
         self.contact_time = 0.0
+        self.attitude_prior = self.x[state.QUATERNION].copy()  # PX4's filter (`_px4_view`)
         self.streams = {"HEARTBEAT": _Stream(c.heartbeat_rate),
                         "ATTITUDE_QUATERNION": _Stream(c.attitude_rate),
                         "HIGHRES_IMU": _Stream(c.attitude_rate),
@@ -612,6 +651,19 @@ class Emulator:
             self._event(t, "faults started: " + ", ".join(p for p in parts if p))
 
     # ---- sending ----------------------------------------------------------------------
+    def _px4_view(self, y):
+        """The measured state y (15,) as PX4 reports it: its attitude the filter's
+        estimate (`SitlConfig.attitude_time_constant`; y as it is at 0), which moves
+        the filter on by one IMU period."""
+        if self.config.attitude_time_constant <= 0:
+            return y
+        q, prior = self._fuse_jit(self.attitude_prior, y[state.QUATERNION],
+                                  y[state.BODY_RATE])
+        self.attitude_prior = np.asarray(prior)
+        y = np.array(y, copy=True)
+        y[state.QUATERNION] = np.asarray(q)
+        return y
+
     def _send(self, link, msg):
         link.mav.send(msg)
         self.sent[msg.get_type()] += 1
@@ -630,7 +682,7 @@ class Emulator:
         imu_due = [name for name in ("ATTITUDE_QUATERNION", "HIGHRES_IMU", "NAMED_VALUE_FLOAT")
                    if name in s and s[name].due(t)]
         if imu_due:
-            y = measure(x, c.noise, self.rng_px4)
+            y = self._px4_view(measure(x, c.noise, self.rng_px4))
             q = protocol.quaternion_to_mavlink(y[state.QUATERNION])
             rate = protocol.vector_to_mavlink(y[state.BODY_RATE])
         if "ATTITUDE_QUATERNION" in imu_due:
@@ -877,6 +929,9 @@ def add_arguments(parser: argparse.ArgumentParser):
     a("--noise", type=float, nargs=5, default=list(d.noise),
       metavar=("POS", "ATT", "VEL", "RATE", "LEG"),
       help="measurement noise standard deviations [m, rad, m/s, rad/s, m]")
+    a("--attitude-filter-ms", type=float, default=None,
+      help="time constant of PX4's attitude filter [ms] (0: send the measured attitude; "
+           "default: sim.ATTITUDE_FILTER with --noise, else 0)")
     a("--fault-after", type=float, default=d.fault_after,
       help="faults start this long after the first arming in OFFBOARD [s]")
     a("--drop-mocap", type=float, default=d.drop_mocap,
@@ -903,7 +958,8 @@ def config_from_args(args) -> SitlConfig:
         noise=tuple(args.noise), fault_after=args.fault_after, drop_mocap=args.drop_mocap,
         mocap_delay=args.mocap_delay_ms * 1e-3, nan_mocap=args.nan_mocap,
         stop_heartbeat=args.stop_heartbeat, seed=args.seed, duration=args.duration,
-        out=args.out)
+        out=args.out, attitude_filter=None if args.attitude_filter_ms is None
+        else args.attitude_filter_ms * 1e-3)
 
 
 def main(args) -> int:
