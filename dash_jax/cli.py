@@ -127,6 +127,7 @@ def _run_scenario(args, name, duration=None, tick_fn=None, params=None):
 _SHOWN = [("hops", "hops", "{:d}"), ("injected effort", "injected_effort_Ns", "{:.2f} N s"),
           ("mean injected thrust", "mean_injected_thrust_N", "{:.2f} N"),
           ("max tilt", "max_tilt_deg", "{:.2f} deg"),
+          ("max yaw rate", "max_yaw_rate_radps", "{:.2f} rad/s"),
           ("horizontal drift", "horizontal_drift_m", "{:.3f} m"),
           ("steady position error", "steady_position_error_m", "{:.4f} m"),
           ("steady velocity RMS error", "steady_velocity_rms_mps", "{:.4f} m/s"),

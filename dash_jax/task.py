@@ -120,6 +120,26 @@ class Weights:
         can recover from; without these weights hopping at 0.3 m/s pitches over within
         a few hops (`benchmarks/gait_sweep.py` sweeps them in closed loop).
 
+        The yaw rate weighs 5 / (rad/s)^2 (it was 0.2; yaw 2 / rad^2). Why: the hop
+        trials that crashed did so 1.4 to 2.5 s after a push of 0.27 m/s or more, and a
+        replay of one (seed 5 of the default distributions, `dash-jax montecarlo hop
+        --replay 5`) spun up in yaw, 0.55 rad/s within 0.5 s of the start (the vanes at
+        their stops and slew-limited, their yaw moments unbalanced) and 13.6 rad/s by
+        4.8 s, the roll and pitch control lost as it spun; with a weight of 0.2 the plans
+        let the spin grow and the attitude loop tracks their body rate, so nothing damps
+        it. Judged by the Monte Carlo harness (attitude filter in the loop, this 2-core
+        CPU, both weights in one compiled batch, `benchmarks/montecarlo_factors.py --knobs
+        default yawrate=5`), successes / crashes with 5 against 0.2: hop seeds 0 to 47
+        39 / 3 against 29 / 3 (12 seeds succeed with it alone, 2 without it alone, exact
+        sign test p = 0.013; re-centring failing in 9 trials against 19), traverse seeds
+        0 to 23 10 / 3 against 9 / 2, fly seeds 0 to 23 23 / 0 against 23 / 0
+        (`benchmarks/results/montecarlo_factors_lcp_yawrate5_{hop,traverse,fly}_cpu.json`);
+        16 hop seeds that crashed on the GPU (`montecarlo_factors_lcp_af_caps_gpu_gpu.json`)
+        crashed 5 times against 12 on this CPU (a throwaway run). In the ideal loop hop,
+        hover and fly are unchanged and traverse passes every check
+        (`benchmarks/results/scenarios_lcp_yawrate5.0_cpu.json`). A yaw weight of 20 as
+        well undid part of it (those 16 seeds: 9 crashes).
+
         The horizontal velocity weighs 30 / (m/s)^2 and, at the end of the horizon, 200
         times that, with the end position 50 times its running weight: the horizon sees
         about one hop, and a plan that leaves it with speed it did not plan for is the
@@ -172,7 +192,7 @@ class Weights:
 WEIGHT_KNOBS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 30.0, "R": 0.02,
                 "vane": 1.0, "QE": 3.0, "term": 10.0, "tatt": 50.0, "tpos": 50.0,
                 "tvel": 200.0, "cap": 0.0, "tau": 0.5,
-                "yaw": 2.0, "yawrate": 0.2}
+                "yaw": 2.0, "yawrate": 5.0}
 
 
 def terminal_factors(base: float = 10.0, energy: float | None = None, **parts):

@@ -86,6 +86,7 @@ def test_summary_reports_plant_failures_and_controller_status():
     r.step_status[200] = StepStatus.BAD_INPUT
     r.status[5] = ControlStatus.BAD_STATE
     r.keep_out[50, 1] = 0.01  # 1 cm inside a sphere
+    r.X[30, state.BODY_RATE] = [0.5, 0.2, -2.5]  # a yaw spin of 2.5 rad/s
     s = metrics.summarize(r)
     assert s["plant_failures"] == 4
     assert s["plant_step_status"] == {"OK": 396, "BAD_INPUT": 1, "LCP_FAILED": 3}
@@ -93,6 +94,7 @@ def test_summary_reports_plant_failures_and_controller_status():
     assert abs(s["keep_out_violation_m"] - 0.01) < 1e-12
     assert abs(s["injected_effort_Ns"] - 2.0 * 2.0) < 1e-9  # 2 N over 2 s
     assert s["hops"] == 0 and s["max_tilt_deg"] == 0.0
+    assert s["max_yaw_rate_radps"] == 2.5
     assert not s["crashed"] and s["crash_time_s"] is None
 
 
