@@ -49,7 +49,7 @@ CONTROLLERS = {"current": ({}, {}),
                "baseline": ({"compensate_delay": False}, {"rotor_lead": 0.0})}
 
 
-def mpc_overrides(items, config_class=mpc.MPCConfig) -> dict:
+def config_overrides(items, config_class=mpc.MPCConfig) -> dict:
     """{field: value} of FIELD=VALUE items naming fields of config_class (`MPCConfig`
     by default, `sim.SimConfig` for the loop's; Python literals)."""
     out = {}
@@ -78,7 +78,7 @@ def weight_setting(text: str) -> dict:
 
 
 def overrides_suffix(overrides: dict) -> str:
-    """The file-name part of `mpc_overrides`' fields: "_<field><value>" each, in order
+    """The file-name part of `config_overrides`' fields: "_<field><value>" each, in order
     (a tuple's entries joined by "-", so the name holds no spaces or brackets)."""
     text = lambda v: "-".join(map(str, v)) if isinstance(v, (tuple, list)) else str(v)
     return "".join(f"_{k}{text(v)}" for k, v in overrides.items())
@@ -166,7 +166,7 @@ def main(argv=None):
                              "thrust_gain_rate=0; the label gains _<field><value>")
     args = parser.parse_args(argv)
     trials = 2 if args.smoke else args.trials
-    extra = mpc_overrides(args.mpc)
+    extra = config_overrides(args.mpc)
     mpc_options, loop_options = CONTROLLERS[args.controller]
     if args.iterations is not None:
         mpc_options = {**mpc_options, "iterations": args.iterations}

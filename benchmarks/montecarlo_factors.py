@@ -38,7 +38,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
 from montecarlo_baseline import (  # noqa: E402
     KINDS,
-    mpc_overrides,
+    config_overrides,
     progress_printer,
     save_report,
     summary,
@@ -72,9 +72,9 @@ def main(argv=None):
     trials = 2 if args.smoke else args.trials
     args.out = output_dir(args)
     dist = montecarlo.Distributions()
-    sim_options = mpc_overrides(args.sim, sim.SimConfig)
+    sim_options = config_overrides(args.sim, sim.SimConfig)
     config = montecarlo.loop_config(plant_kind=KINDS[args.plant](), **sim_options)
-    overrides = mpc_overrides(args.mpc)
+    overrides = config_overrides(args.mpc)
     controller = montecarlo.harness_controller(dist, **overrides)
     out = {"plant": args.plant, "trials": trials, "mpc_options": overrides,
            "sim_options": sim_options, "arms": {

@@ -39,7 +39,7 @@ jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
 from montecarlo_baseline import (  # noqa: E402
-    mpc_overrides,
+    config_overrides,
     overrides_suffix,
     progress_printer,
     save_report,
@@ -100,7 +100,7 @@ def main(argv=None):
         seeds = list(range(args.first_seed, args.first_seed + args.trials))
     seeds = seeds[:2 if args.smoke else None]
     duration = 0.3 if args.smoke else None
-    arms = {"a": mpc_overrides(args.mpc_a), "b": mpc_overrides(args.mpc_b)}
+    arms = {"a": config_overrides(args.mpc_a), "b": config_overrides(args.mpc_b)}
     tag = args.tag or overrides_suffix(arms["b"])[1:] or "default"
     tag = tag if args.draws == "all" else f"{args.draws}_{tag}"
     dist = montecarlo.factor_arms()[args.draws]

@@ -28,7 +28,7 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, write  # noqa: E402
-from montecarlo_baseline import mpc_overrides, overrides_suffix, weight_setting  # noqa: E402
+from montecarlo_baseline import config_overrides, overrides_suffix, weight_setting  # noqa: E402
 
 from dash_jax import DashParams, mpc, plants, scenarios, sim  # noqa: E402
 from dash_jax import task as task_lib  # noqa: E402
@@ -51,7 +51,7 @@ def main(argv=None):
                         help='cost weights: "default" or knob=value,... (task.Weights.tuned); '
                              "the file name gains _<knob><value>")
     args = parser.parse_args(argv)
-    extra = mpc_overrides(args.mpc)
+    extra = config_overrides(args.mpc)
     knobs = weight_setting(args.knobs)
     params = DashParams.default().validate()
     controller = mpc.Controller(mpc.MPCConfig(**extra))

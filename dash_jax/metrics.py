@@ -167,8 +167,8 @@ def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
         "mean_thrust_N": float(np.mean(result.thrust)),
         "max_tilt_deg": float(np.degrees(np.max(tilt(X)[finite]))) if finite.any()
         else None,
-        # [rad/s] the largest |body z rate|: the yaw spin that tips hoppers over after
-        # a push (the yaw weights are low, so the plans let it grow)
+        # [rad/s] the largest |body z rate|: the yaw spin that tipped hoppers over after
+        # a push while the yaw-rate weight was low (`task.Weights.default`)
         "max_yaw_rate_radps": float(np.max(np.abs(state.body_rate(X[finite])[:, 2])))
         if finite.any() else None,
         "min_body_clearance_m": float(np.nanmin(result.body_clearance)),
