@@ -41,6 +41,7 @@ MIN_RATE = 50.0  # [Hz] wall-clock rate floor of a 200 Hz stream on a loaded 2-c
 STARTUP_TIMEOUT = 120.0  # [s] import and compile on a loaded machine
 FLOAT32_ATOL = 1e-6  # [m] a float32 field (ODOMETRY, NAMED_VALUE_FLOAT) near 1 m
 LOSS_TIMEOUT = 0.3  # [s] the flight process's offboard_loss_timeout
+PASSIVE_SAMPLES = 200  # plant steps (1 s at 5 ms) the passive stage lasts at least
 HEARTBEAT_RATE = 5.0  # [Hz] both processes: mode changes show within 0.2 s
 
 
@@ -243,10 +244,15 @@ class Flight:
         return self.done[name]
 
     def _passive(self):
+        """At least 1 s on the wall clock and PASSIVE_SAMPLES plant steps: the
+        emulator's clock lags the wall clock when a test worker compiles beside it (a
+        CI run once saw 64 steps in the wall second), and the checks of the standing
+        start need the spring to have settled."""
         c = self.client
         self.process.ready()
         start = time.monotonic()
         c.wait(1.0)
+        c.wait(STARTUP_TIMEOUT, lambda: len(c.of("ODOMETRY")) >= PASSIVE_SAMPLES)
         return {"start": start, "end": time.monotonic()}
 
     def _offboard(self):
