@@ -48,9 +48,7 @@ Choices the paper leaves open, made here:
 - The task (weights, reference, obstacles, terrain, parameters) is `task.Task`.
 - References are piecewise-linear position paths (`task.Reference`): position hold is one
   waypoint, a velocity command two; the reference velocity is the path's slope and the
-  orientation is upright with the reference yaw. A velocity command's path is moved
-  along its velocity to the robot at every tick (`along_track_anchor`: its along-track
-  position is no target). The reference is moved to within
+  orientation is upright with the reference yaw. The reference is moved to within
   `MPCConfig.max_reference_distance` of the robot, and the energy target to within the
   energy of lifting the robot that far (a reference governor); the controller says so.
 - Safety: a non-finite, non-unit-quaternion or stale state, non-finite task data (the
@@ -649,16 +647,14 @@ class Controller:
         return jnp.where(use, y, x), jnp.where(use, t_end, jnp.asarray(t, x.dtype))
 
     def govern_reference(self, task: Task, x, t):
-        """Stage 3: the reference governor. Returns (solver data, limited): a velocity
-        command's path moved along its velocity to the robot (`along_track_anchor`), the
-        reference path moved to within `max_reference_distance` of the robot and the energy target
+        """Stage 3: the reference governor. Returns (solver data, limited): the reference
+        path moved to within `max_reference_distance` of the robot and the energy target
         to within the energy of lifting it that far; limited says whether either moved.
         Non-finite task data is replaced by zeros (`check_inputs` has flagged it)."""
         cfg = self.config
         dtype = x.dtype
         params = task.params
-        X_ref = along_track_anchor(task.reference, self.problem_data(task, t, dtype).X_ref,
-                                   x)
+        X_ref = self.problem_data(task, t, dtype).X_ref
         offset = state.position(X_ref) - state.position(x)[None]
         dist = jnp.linalg.norm(offset, axis=1, keepdims=True)
         scale = jnp.minimum(1.0, cfg.max_reference_distance / jnp.maximum(dist, 1e-9))
@@ -826,29 +822,6 @@ class Controller:
                        quat.normalize(state.quaternion(X[1])), state.body_rate(X[1]))
 
 
-def along_track_anchor(reference, X_ref, x):
-    """X_ref [N+1, 15] with its positions moved along the reference velocity at its first
-    knot, d, by d . (p - p_ref_0) d (p the position of x (15,)) where
-    `reference.along_track` is 1 and the reference moves (|v_ref_0| > 1e-6 m/s):
-    the plan's reference starts level with the robot along the command and runs at the
-    commanded velocity from there, its cross-track position unchanged. A hold, a timed
-    path (along_track 0) or a command that has ended is unchanged.
-
-    Why: a velocity command tracked as a timed path makes the robot make up every metre
-    it fell behind (or got ahead): in a replay of traverse seed 3 of the Monte Carlo's
-    default distributions it started 0.5 m behind the path after 2.5 s at rest and
-    surged to 0.73 m/s against a 0.46 m/s command to catch up, and after a push it must
-    go slower than commanded. The measured effect is in the README's robustness section.
-    """
-    v0 = state.velocity(X_ref[0])
-    speed = jnp.linalg.norm(v0)
-    moving = speed > 1e-6
-    d = jnp.where(moving, v0 / jnp.where(moving, speed, 1.0), 0.0)
-    lag = jnp.dot(state.position(x) - state.position(X_ref[0]), d)
-    shift = jnp.asarray(reference.along_track, x.dtype) * lag * d
-    return state.replace(X_ref, position=state.position(X_ref) + shift[None])
-
-
 __all__ = ["Controller", "MPCConfig", "Command", "ControllerState", "ControlInfo",
            "ControlStatus", "InputCheck", "Plan", "ProblemData", "make_problem",
-           "CONTACT_DISTANCE", "along_track_anchor"]
+           "CONTACT_DISTANCE"]

@@ -215,20 +215,12 @@ class Reference:
     times (W,) [s] increasing; positions (W, 3) [m, world]; yaw scalar [rad];
     energy: E_ref [J] (`dynamics.mechanical_energy` convention). Before the first and
     after the last waypoint the position is held.
-
-    along_track (scalar, 0 or 1): 1 for a velocity command (`velocity_command`), whose
-    position along the commanded direction is no target: the controller's reference
-    governor moves the path along the reference velocity to the robot's along-track
-    position at every tick (`mpc.Controller.govern_reference`), so distance lost to a
-    push, a slow start or a heavy plant is not made up by a surge; across it the path is
-    held. 0 (the default) for a timed path or a hold, followed in time.
     """
 
     times: jnp.ndarray
     positions: jnp.ndarray
     yaw: jnp.ndarray
     energy: jnp.ndarray
-    along_track: jnp.ndarray = dataclasses.field(default_factory=lambda: np.asarray(0.0))
 
 
 def position_hold(position, energy, yaw=0.0, waypoints: int = 2) -> Reference:
@@ -238,16 +230,12 @@ def position_hold(position, energy, yaw=0.0, waypoints: int = 2) -> Reference:
                      np.asarray(yaw, float), np.asarray(energy, float))
 
 
-def velocity_command(start, velocity, duration, energy, yaw=0.0, t0=0.0,
-                     along_track: bool = True) -> Reference:
-    """Move from `start` (3,) at `velocity` (3,) [m/s] for `duration` [s] from t0, then
-    hold. along_track: the position along `velocity` is free (`Reference.along_track`);
-    False makes it a timed path, its along-track position a target too."""
+def velocity_command(start, velocity, duration, energy, yaw=0.0, t0=0.0) -> Reference:
+    """Move from `start` (3,) at `velocity` (3,) [m/s] for `duration` [s] from t0, then hold."""
     p0 = np.asarray(start, float)
     p1 = p0 + np.asarray(velocity, float) * duration
     return Reference(np.array([t0, t0 + duration]), np.stack([p0, p1]),
-                     np.asarray(yaw, float), np.asarray(energy, float),
-                     np.asarray(float(along_track)))
+                     np.asarray(yaw, float), np.asarray(energy, float))
 
 
 def waypoints(times, positions, energy, yaw=0.0) -> Reference:
@@ -382,9 +370,6 @@ class Task:
                              f"{np.shape(ref.times)} and {np.shape(ref.positions)}")
         if not _finite_host(ref):
             raise ValueError("Reference: every entry must be finite")
-        if np.shape(ref.along_track) != () or float(ref.along_track) not in (0.0, 1.0):
-            raise ValueError(f"Reference.along_track: 0 or 1 expected, got "
-                             f"{np.asarray(ref.along_track).tolist()}")
         w = self.weights
         shapes = {"state": (state.NDX,), "energy": (), "control": (actuation.NU,),
                   "terminal": (state.NDX + 1,), "capture": (2,)}

@@ -290,42 +290,6 @@ def test_return_reference_heads_back_to_the_hold(params, offset, expected):
     np.testing.assert_allclose(np.asarray(state.velocity(off.X_ref)), 0.0)
 
 
-@pytest.mark.parametrize("position", [(-0.3, 0.1, 1.0), (0.9, -0.4, 1.2)])
-def test_velocity_command_starts_level_with_the_robot(params, position):
-    """A velocity command along x: the governor's reference starts where the robot is
-    along x and runs at the command from there; across (y, z) it is the path's; a timed
-    path (along_track False) is followed in time; a hold and an ended command are
-    unchanged."""
-    energy = task_lib.rest_energy(params, 1.0)
-    command = task_lib.velocity_command([0.0, 0.0, 1.0], [0.4, 0.0, 0.0], 5.0, energy)
-    x = state.make_state(position)
-    controller = mpc.Controller(mpc.MPCConfig())
-    t = 1.0
-    task = dataclasses.replace(_hover_task(params), reference=command)
-    ref = np.asarray(controller.problem_data(task, t).X_ref)
-    data, limited = controller.govern_reference(task, x, t)
-    got = np.asarray(data.X_ref)
-    assert not bool(limited)
-    ts = t + controller.config.dt * np.arange(ref.shape[0])
-    np.testing.assert_allclose(got[:, 0], position[0] + 0.4 * (ts - t), atol=1e-12)
-    np.testing.assert_allclose(got[:, 0] - ref[:, 0], position[0] - 0.4 * t, atol=1e-12)
-    np.testing.assert_allclose(got[:, 1:3], ref[:, 1:3], atol=1e-12)
-    np.testing.assert_allclose(state.velocity(got), state.velocity(ref), atol=1e-12)
-    timed = dataclasses.replace(task, reference=task_lib.velocity_command(
-        [0.0, 0.0, 1.0], [0.4, 0.0, 0.0], 5.0, energy, along_track=False))
-    np.testing.assert_allclose(controller.govern_reference(timed, x, t)[0].X_ref, ref,
-                               atol=1e-12)
-    np.testing.assert_allclose(controller.govern_reference(task, x, 6.0)[0].X_ref,
-                               controller.govern_reference(timed, x, 6.0)[0].X_ref,
-                               atol=1e-12)
-    hold = _hover_task(params, position=(0.5, 0.0, 1.1))  # within the governor's reach
-    np.testing.assert_allclose(controller.govern_reference(hold, x, t)[0].X_ref,
-                               controller.problem_data(hold, t).X_ref, atol=1e-12)
-    with pytest.raises(ValueError, match="along_track"):
-        dataclasses.replace(task, reference=dataclasses.replace(
-            command, along_track=np.asarray(0.5))).validate()
-
-
 def test_energy_matches_mechanical_energy_in_value_and_derivatives(params):
     """`mpc.energy` (tangent from a reverse-mode gradient) against
     `dynamics.mechanical_energy`: value, forward- and reverse-mode Jacobians in the state,
