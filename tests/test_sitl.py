@@ -109,6 +109,15 @@ class Client:
                 return False
             time.sleep(0.002)
 
+    def wait_plant(self, seconds, timeout=STARTUP_TIMEOUT):
+        """Wait until the emulator's clock (the newest ODOMETRY's stamp) has gone on by
+        `seconds` [s]: on a loaded machine it lags the wall clock (a CI run saw a
+        third of real time while a test worker compiled beside it), and a manoeuvre
+        timed on the wall clock would then last a third as long on the robot."""
+        stamp = lambda: max((m.time_usec for m in self.of("ODOMETRY")), default=0)
+        end = stamp() + seconds * 1e6
+        assert self.wait(timeout, lambda: stamp() >= end), "the emulator's clock stopped"
+
     def timed(self, kind, since=-math.inf, until=math.inf):
         with self.lock:
             return [(t, m) for t, m in self.log.get(kind, []) if since <= t < until]
@@ -290,17 +299,17 @@ class Flight:
         c.stream(self.commands["hover"])
         nan = self.commands["hover"].copy()
         nan[0] = np.nan
-        c.wait(0.2)
+        c.wait_plant(0.2)
         c.send_once(nan)
-        c.wait(0.2)
+        c.wait_plant(0.2)
         w["high"] = time.monotonic()
         high = self.commands["hover"].copy()
         high[protocol.MOTOR_CHANNELS] = 1.5  # out of range: clipped to full speed
         c.stream(high)
-        c.wait(0.12)
+        c.wait_plant(0.12)
         w["brake"] = time.monotonic()
         c.stream(self.commands["brake"])
-        c.wait(0.2)
+        c.wait_plant(0.2)
         w["end"] = time.monotonic()
         return w
 
