@@ -156,8 +156,14 @@ def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
     clearance = -np.max(result.keep_out, axis=1) if result.obstacles.size else None
     solve_time = np.asarray(result.solve_time)
     finite = np.all(np.isfinite(X), axis=1)
+    crashed = crash(X, result.body_clearance, result.plant_dt)
+    # the samples up to the crash (all of them without one): what a tumble does after it
+    # says nothing of the controller
+    before = finite & (np.arange(len(finite)) < (
+        round(crashed["crash_time_s"] / result.plant_dt) if crashed["crashed"]
+        else len(finite)))
     return {
-        **crash(X, result.body_clearance, result.plant_dt),
+        **crashed,
         "duration_s": duration,
         "hops": int(touchdowns.size),
         "hops_per_s": touchdowns.size / duration,
@@ -167,10 +173,11 @@ def summarize(result, min_flight: float = MIN_FLIGHT) -> dict:
         "mean_thrust_N": float(np.mean(result.thrust)),
         "max_tilt_deg": float(np.degrees(np.max(tilt(X)[finite]))) if finite.any()
         else None,
-        # [rad/s] the largest |body z rate|: the yaw spin that tipped hoppers over after
-        # a push while the yaw-rate weight was low (`task.Weights.default`)
-        "max_yaw_rate_radps": float(np.max(np.abs(state.body_rate(X[finite])[:, 2])))
-        if finite.any() else None,
+        # [rad/s] the largest |body z rate| up to a crash: the yaw spin that tipped
+        # hoppers over after a push while the yaw-rate weight was low
+        # (`task.Weights.default`)
+        "max_yaw_rate_radps": float(np.max(np.abs(state.body_rate(X[before])[:, 2])))
+        if before.any() else None,
         "min_body_clearance_m": float(np.nanmin(result.body_clearance)),
         "horizontal_drift_m": float(np.max(np.linalg.norm(err[:, :2], axis=1))),
         "position_rms_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),

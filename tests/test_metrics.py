@@ -118,6 +118,19 @@ def test_crash_is_the_first_of_tilt_body_contact_or_nan():
     assert s["crashed"] and s["crash_reason"] == "non-finite state"
 
 
+def test_yaw_rate_counts_only_up_to_the_crash():
+    """The tumble after a crash spins the body: its rate is not the controller's."""
+    r = _Result()
+    r.X[50, state.BODY_RATE] = [0.0, 0.0, 1.5]
+    r.X[300:, state.QUATERNION] = [np.cos(0.6), np.sin(0.6), 0, 0]  # tipped: crash at 300
+    r.X[301:, state.BODY_RATE] = [0.0, 0.0, 9.0]  # the tumble
+    s = metrics.summarize(r)
+    assert s["crashed"] and s["crash_time_s"] == 301 * r.plant_dt
+    assert s["max_yaw_rate_radps"] == 1.5
+    r.X[300, state.BODY_RATE] = [0.0, 0.0, -4.0]  # the crash sample itself counts
+    assert metrics.summarize(r)["max_yaw_rate_radps"] == 4.0
+
+
 def test_recentre_error_counts_only_from_three_seconds_after_the_last_push():
     """A run pushed 0.3 m off at 1 s that is back within 5 cm from 3.5 s on: its error
     from 4 s (3 s after the push) is that 5 cm, whatever the excursion before; pushed at
