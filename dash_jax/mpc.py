@@ -225,7 +225,28 @@ class MPCConfig:
     (the servos' slew, the rotors' lag under the vanes' thrust-proportional force,
     latency; the vanes are at their stops at 5 % of a hop's plant steps and 24 % of a
     traverse's), so a plan that needs a moment asks for it with more angle or more
-    thrust. 0.8 by default, together with a cold_start_margin of 150 (at 50 the margin
+    thrust. 0.65 by default (it was 0.8). Why: in traverse's failures the factor that
+    told most was the vanes' drawn effectiveness (speed windows failing in 74 % of the
+    quarter of trials with the weakest vanes against 21 % of the strongest,
+    `benchmarks/results/montecarlo_factors_lcp_af_caps_kom08_trav_gpu_gpu.json`), and
+    more inertia failed more too: the plans counted on pitch authority the robot did not
+    have. Judged by the Monte Carlo harness, default distributions, seeds 0 to 499, on
+    one NVIDIA H200, successes / crashes with 0.65 against 0.8: traverse 354 / 22
+    against 214 / 54 (seed by seed 173 successes with 0.65 alone, 33 with 0.8 alone,
+    exact sign test p = 4e-24; crashes 14 against 46, p = 4e-5; speed windows failing
+    111 against 253, fewer than 3 hops before the strip 32 against 58, keep-out
+    violations 27 against 20, p = 0.36), hop 369 / 36 against 358 / 37 (p = 0.36), fly
+    465 / 0 against 473 / 0 (velocity RMS after the push failing 35 against 27, p =
+    0.06) (`benchmarks/results/montecarlo_factors_lcp_s25vm065_{trav,hop,fly}500_gpu.json`
+    against `montecarlo_factors_lcp_s25vm08_{trav,hop,fly}500_gpu.json`, the per-trial
+    reports beside them, made by `python benchmarks/montecarlo_factors.py --trials 500
+    --scenarios traverse --arms all --knobs default --mpc vane_margin=0.65
+    --save-reports`). 0.5 gave the same within what 150 and 200 trials tell (traverse
+    113 / 4 against 108 / 4 of 150 at 0.65, hop 147 / 9 against 152 / 10 of 200;
+    `montecarlo_factors_lcp_s25vm05_{trav,hop}_gpu.json`, `..._s25vm065_{trav,hop}_gpu.json`).
+    In the ideal loop the traverse passes every check with 0.65 (9 hops before the strip,
+    10 after, speed windows 0.022 m/s off against 0.056; `scenarios_lcp_cpu.json`).
+    History: 0.8 came in together with a cold_start_margin of 150 (at 50 the margin
     made the ideal-loop traverse, the README's first command, fly its approach to the
     strip instead of hopping it, 0 hops before it; at 150 it hops 9 times before the
     strip and 11 after and passes every check, the speed windows too, 0.054 m/s). The
@@ -307,7 +328,7 @@ class MPCConfig:
     return_time: float = 0.0
     return_speed: float = 0.3
     state_filter: tuple = (0.0, 0.0, 0.0, 0.0)
-    vane_margin: float = 0.8
+    vane_margin: float = 0.65
     thrust_floor: float = 0.0
 
     def __post_init__(self):
