@@ -240,8 +240,9 @@ class MPCConfig:
     0.06) (`benchmarks/results/montecarlo_factors_lcp_s25vm065_{trav,hop,fly}500_gpu.json`
     against `montecarlo_factors_lcp_s25vm08_{trav,hop,fly}500_gpu.json`, the per-trial
     reports beside them, made by `python benchmarks/montecarlo_factors.py --trials 500
-    --scenarios traverse --arms all --knobs default --mpc vane_margin=0.65
-    --save-reports`). 0.5 gave the same within what 150 and 200 trials tell (traverse
+    --scenarios traverse --arms all --knobs default cap=10000 --batch 1000 --mpc
+    vane_margin=0.65 --save-reports`, and without `--mpc` and the capture arm for 0.8).
+    0.5 gave the same within what 150 and 200 trials tell (traverse
     113 / 4 against 108 / 4 of 150 at 0.65, hop 147 / 9 against 152 / 10 of 200;
     `montecarlo_factors_lcp_s25vm05_{trav,hop}_gpu.json`, `..._s25vm065_{trav,hop}_gpu.json`).
     In the ideal loop the traverse passes every check with 0.65 (9 hops before the strip,
