@@ -207,19 +207,41 @@ class MPCConfig:
     model errors leave the real loop no room for more position gain;
     state_filter: (position, attitude, velocity, body rate) weights of the last plan's
     prediction against the measurement-based one in flight (`filter`; 0: the
-    measurement alone). Off by default: velocity and body rate at 0.5, 24 seeds,
-    successes / crashes hop 9 / 5 against 3 / 4 off on seeds 0 to 23 but 5 / 5 against
-    6 / 2 on seeds 24 to 47, traverse 9 / 10 against 10 / 10, fly 14 / 0 against 12 / 0
-    (`benchmarks/results/montecarlo_lcp_state_filter_v05{,_from24}_cpu.json` against
-    `montecarlo_lcp_return_time0.0_cpu.json`, `montecarlo_lcp_hop_from24_cpu.json`,
-    `montecarlo_lcp_cold1_margin50_cpu.json`): more hops that re-centre, as many
-    crashes or more, nothing 48 seeds can tell apart. With today's defaults and the
-    attitude too, (0, 0.5, 0.5, 0.5): on the noise alone (`montecarlo.factor_arms`
-    "noise", hop, 12 seeds) 12 successes against 9, the largest error after 3 s 0.089
-    m against 0.287 (`benchmarks/results/montecarlo_seeds_hop_noise_sf_rvw05_cpu.json`),
-    but on the default distributions, hop seeds 0 to 23, 10 / 2 against 12 / 4, with
-    re-centring failing in 14 trials against 12 (`montecarlo_seeds_hop_sf_rvw05_cpu.json`):
-    the plan's prediction it blends in is wrong by the model errors and the push;
+    measurement alone). (0, 0, 0.5, 0.5) by default: velocity and body rate half from
+    the plan (it was off). A fixed-gain observer: with white measurement noise the
+    blend leaves (1 - w) / (1 + w) of its variance, a third at 0.5, at the price of a
+    lag of w / (1 - w) ticks behind a push and of the plan's model error (a thrust
+    10 % off biases the velocity by about a tick's worth of its acceleration, 0.03
+    m/s). Why: fly's failures were the velocity noise (velocity RMS after the push
+    failing in 21 % of the quarter of trials with the most velocity noise against 1 %
+    of the least, body-rate noise 17 % against 2 %;
+    `benchmarks/results/montecarlo_factors_lcp_s25vm065_fly500_gpu.json`), and the
+    feedback of the capture term (`task.Weights`) amplified it. Judged by the Monte
+    Carlo harness, default distributions, seeds 0 to 255, one NVIDIA H200, successes /
+    crashes with the filter against without (the 500-trial run's first 256 seeds): fly
+    256 / 0 against 235 / 0 (21 seeds succeed with it alone, none without it alone,
+    exact sign test p = 1e-6), hop 187 / 19 against 194 / 16 (p = 0.4), traverse
+    181 / 8 against 184 / 12 (p = 0.8; but 11 trials hop fewer than 3 times after the
+    strip with it alone, 2 without it alone); with the capture term at 10000 / m^2,
+    fly 249 / 0 against 166 / 0 (p = 2e-25)
+    (`benchmarks/results/montecarlo_factors_lcp_s26sf05_{fly,hop,traverse}_gpu.json`
+    against `montecarlo_factors_lcp_s25vm065_{fly,hop,trav}500_gpu.json`, the
+    per-trial reports beside them, made by `python benchmarks/montecarlo_factors.py
+    --trials 256 --scenarios fly --arms all --knobs default cap=3000 cap=10000
+    --batch 768 --save-reports --mpc "state_filter=(0.0,0.0,0.5,0.5)"`). The ideal
+    loop passes every check with it (traverse 9 hops before the strip, 11 after, speed
+    windows 0.039 m/s off; `scenarios_lcp_state_filter0.0-0.0-0.5-0.5_cpu.json`).
+    Earlier, at 24 seeds and other defaults, nothing could be told apart: velocity and
+    body rate at 0.5, successes / crashes hop 9 / 5 against 3 / 4 off on seeds 0 to 23
+    but 5 / 5 against 6 / 2 on seeds 24 to 47, traverse 9 / 10 against 10 / 10, fly
+    14 / 0 against 12 / 0 (`benchmarks/results/montecarlo_lcp_state_filter_v05{,_from24}_cpu.json`
+    against `montecarlo_lcp_return_time0.0_cpu.json`, `montecarlo_lcp_hop_from24_cpu.json`,
+    `montecarlo_lcp_cold1_margin50_cpu.json`); with the attitude too, (0, 0.5, 0.5,
+    0.5): on the noise alone (`montecarlo.factor_arms` "noise", hop, 12 seeds) 12
+    successes against 9, the largest error after 3 s 0.089 m against 0.287
+    (`benchmarks/results/montecarlo_seeds_hop_noise_sf_rvw05_cpu.json`), on the
+    default distributions, hop seeds 0 to 23, 10 / 2 against 12 / 4
+    (`montecarlo_seeds_hop_sf_rvw05_cpu.json`);
     vane_margin: the plans count on this fraction of the vanes' identified effect (c4,
     `planning_task`): a robustness margin for what the vanes lose between plan and robot
     (the servos' slew, the rotors' lag under the vanes' thrust-proportional force,
@@ -328,7 +350,7 @@ class MPCConfig:
     thrust_gain_limits: tuple = (0.8, 1.25)
     return_time: float = 0.0
     return_speed: float = 0.3
-    state_filter: tuple = (0.0, 0.0, 0.0, 0.0)
+    state_filter: tuple = (0.0, 0.0, 0.5, 0.5)
     vane_margin: float = 0.65
     thrust_floor: float = 0.0
 
