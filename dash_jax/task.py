@@ -47,38 +47,63 @@ class Weights:
     robot that ends the horizon moving towards its reference at |error| / tau pays
     nothing and one moving away pays for its error and its speed together.
 
-    The capture term is off by default (`WEIGHT_KNOBS` "cap" 0, "tau" 0.5 s), though it
-    is the strongest hop lever measured so far. With the terminal position (3000 / m^2)
-    and velocity (6000 / (m/s)^2) weights alone the horizon's end asks for a return at
-    about a quarter of the offset per second, too slow to be back within 0.1 m 3 s after
-    a push. Judged by the Monte Carlo harness, default distributions, same seeds, both
-    settings in one compiled batch (`benchmarks/montecarlo_factors.py --arms all --knobs
-    default cap=10000`), on one NVIDIA H100, successes / crashes with 10000 / m^2
-    against without: hop 225 / 20 against 165 / 38 of 400 (seed by seed 91 successes
-    with the term alone and 31 without it alone, exact sign test p = 5e-8; crashes 16
-    against 34, p = 0.015; re-centring failing in 150 trials against 230), traverse
-    44 / 27 against 44 / 31 of 150 (speed windows failing 86 against 96, but keep-out
-    violations 40 against 27: 31 trials violate with it alone, 18 without it alone)
-    (`benchmarks/results/montecarlo_factors_lcp_cap_gpu_gpu.json`,
-    `montecarlo_factors_lcp_cap_trav_gpu_gpu.json`, the per-trial reports beside them).
-    Why it is not the default: with 10000 the ideal-loop traverse (the README's first
-    command) flies on after the strip, 0 hops after it (326 N s of injected effort),
-    failing its check; with the minimum-thrust start as well (`MPCConfig.cold_starts`
-    (1.0, 0.0)) it passes with 3 hops before the strip; at 3000 it passes alone (7
-    hops before, 11 after, speed windows 0.049 m/s off;
+    The capture term is on by default since the velocity filter (`WEIGHT_KNOBS` "cap"
+    10000 / m^2, "tau" 0.5 s; it was off). With the terminal position (3000 / m^2) and
+    velocity (6000 / (m/s)^2) weights alone the horizon's end asks for a return at about
+    a quarter of the offset per second, too slow to be back within 0.1 m 3 s after a
+    push. What kept it off was fly, whose velocity noise the term's feedback amplified
+    (fly 336 / 500 successes with it against 465 without,
+    `benchmarks/results/montecarlo_factors_lcp_s25vm065_fly500_gpu.json`), and the
+    ideal-loop traverse (below); `mpc.MPCConfig.state_filter`, now on, removed both.
+    Judged by the Monte Carlo harness with the filter, default distributions, seeds 0
+    to 255, the settings in one compiled batch, successes / crashes with 10000 / m^2
+    against without: on one NVIDIA H100, hop 230 / 3 against 186 / 15, traverse
+    170 / 16 against 183 / 13, fly 126 / 0 against 128 / 0 of 128
+    (`benchmarks/results/montecarlo_factors_lcp_s26sf05k_{hop,traverse,fly}_gpu.json`,
+    made by `python benchmarks/montecarlo_factors.py --trials 256 --scenarios hop
+    --arms all --knobs default cap=10000 cap=10000,tau=1.0 --batch 768
+    --save-reports` before the change); on one NVIDIA H200, hop 232 / 4 against
+    187 / 19 (seed by seed 50 successes with the term alone, 5 without it alone),
+    traverse 169 / 18 against 181 / 8, fly 249 / 0 against 256 / 0
+    (`montecarlo_factors_lcp_s26sf05_{hop,traverse,fly}_gpu.json`). So hop's success
+    rises from 73 % to 90 % and its crashes fall from 6 % to 1.4 %, while traverse
+    loses 5 points, mostly trials that fly the approach instead of hopping it (fewer
+    than 3 hops before the strip in 43 trials against 24; 41 % of the quarter with the
+    fastest commands, 28 % of the quarter strongest against its model): the term
+    prices the position the hops lose at speed, and flight keeps up. Over the two
+    scenarios crashes fall (19 against 28 of 512 on the H100). tau = 1 s gave the same
+    for hop (232 / 4) and traverse 165 / 10, with fewer than 3 hops before the strip in
+    51 trials. On this 2-core CPU, seeds 0 to 47, hop 44 / 0 against 36 / 3, traverse
+    33 / 0 against 29 / 5 (`montecarlo_factors_lcp_s26sf05_{hop,traverse}48_cpu.json`:
+    the CPU baselines). The ideal loop passes every check with it (traverse 9 hops
+    before the strip, 11 after; hop's effort 15.1 % of hovering;
+    `benchmarks/results/scenarios_lcp_cpu.json`).
+
+    History: with 10000 and without the filter the ideal-loop traverse (the README's
+    first command) flew on after the strip, 0 hops after it (326 N s of injected
+    effort), failing its check; with the minimum-thrust start as well
+    (`MPCConfig.cold_starts` (1.0, 0.0)) it passed with 3 hops before the strip; at
+    3000 it passed alone (7 hops before, 11 after, speed windows 0.049 m/s off;
     `benchmarks/results/scenarios_lcp_cap10000.0_cpu.json`,
     `scenarios_lcp_cold_starts1.0-0.0_cap10000.0_cpu.json`, `scenarios_lcp_cap3000.0_cpu.json`,
     made by `python benchmarks/scenarios.py --only traverse --knobs cap=10000 [--mpc
-    "cold_starts=(1.0,0.0)"]`). On this
-    2-core CPU, hop seeds 0 to 23 of the default distributions, 1000 and 3000 / m^2
-    gave 12 / 2 and 13 / 2 against 12 / 4 without the term
+    "cold_starts=(1.0,0.0)"]`). Judged then (vane margin 1, no filter), same seeds, on
+    one NVIDIA H100, successes / crashes with 10000 / m^2 against without: hop 225 / 20
+    against 165 / 38 of 400 (seed by seed 91 successes with the term alone and 31
+    without it alone, exact sign test p = 5e-8; crashes 16 against 34, p = 0.015;
+    re-centring failing in 150 trials against 230), traverse 44 / 27 against 44 / 31 of
+    150 (speed windows failing 86 against 96, but keep-out violations 40 against 27)
+    (`benchmarks/results/montecarlo_factors_lcp_cap_gpu_gpu.json`,
+    `montecarlo_factors_lcp_cap_trav_gpu_gpu.json`, the per-trial reports beside them).
+    On this 2-core CPU, hop seeds 0 to 23 of the default distributions, 1000 and 3000 /
+    m^2 gave 12 / 2 and 13 / 2 against 12 / 4 without the term
     (`benchmarks/results/montecarlo_factors_lcp_cap_hop_cpu.json`); 10000 gave 17 / 1,
     30000 15 / 1 and 10000 at tau = 1 s 15 / 1 against 13 / 4
     (`montecarlo_factors_lcp_cap2_hop_cpu.json`; the term-free arm of the two runs
     differs by one trial: the batches were composed differently, and the closed loop
     turns rounding into another trajectory). At 3000, traverse seeds 0 to 23 gave
     6 / 5 against 6 / 6, keep-out violations 5 against 7
-    (`montecarlo_factors_lcp_cap3000_traverse_cpu.json`). The large run, with the
+    (`montecarlo_factors_lcp_cap3000_traverse_cpu.json`). The large run with the
     harness's attitude filter (`sim.ATTITUDE_FILTER`), one NVIDIA H100, the three
     settings in one compiled batch, successes / crashes: hop, of 400, 261 / 29 without
     the term, 301 / 24 at 3000 (71 successes with it alone, 31 without it alone,
@@ -89,8 +114,9 @@ class Weights:
     (`benchmarks/results/montecarlo_factors_lcp_af_caps_{gpu,trav_gpu}_gpu.json`, made by
     `python benchmarks/montecarlo_factors.py --trials 400 --scenarios hop --arms all
     --knobs default cap=3000 cap=10000 --batch 1200`, then `--trials 150 --scenarios
-    traverse --batch 450`). Still off: it buys hop's re-centring with traverse's
-    keep-out margin, and the traverse's check is one the issue allows no violation of.
+    traverse --batch 450`). It stayed off then for traverse's keep-out violations;
+    with the keep-out margin of 0.08 m (`mpc.MPCConfig.keep_out_margin`) and the filter
+    they are as many with it as without (7 against 7 on the H100 run above).
     """
 
     state: jnp.ndarray
@@ -191,7 +217,7 @@ class Weights:
 # the knobs of `Weights.tuned` and their values in `Weights.default()`
 WEIGHT_KNOBS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 30.0, "R": 0.02,
                 "vane": 1.0, "QE": 3.0, "term": 10.0, "tatt": 50.0, "tpos": 50.0,
-                "tvel": 200.0, "cap": 0.0, "tau": 0.5,
+                "tvel": 200.0, "cap": 10000.0, "tau": 0.5,
                 "yaw": 2.0, "yawrate": 5.0}
 
 

@@ -97,7 +97,7 @@ def test_cost_is_the_papers_objective(params, controller):
     ref = np.asarray(data.X_ref[-1])
     e = lambda tau: (np.asarray(state.position(x)) - state.position(ref)
                      + tau * (np.asarray(state.velocity(x)) - state.velocity(ref)))[:2]
-    weight, tau = np.asarray(w.capture, float)  # the default's (off: weight 0)
+    weight, tau = np.asarray(w.capture, float)  # the default's
     assert float(prob.terminal(x, data)) == pytest.approx(
         termN + weight * e(tau) @ e(tau), rel=1e-12)
     cap = dataclasses.replace(task, weights=task_lib.Weights.tuned(cap=30.0, tau=0.4))
