@@ -66,7 +66,7 @@ class Weights:
     187 / 19 (seed by seed 50 successes with the term alone, 5 without it alone),
     traverse 169 / 18 against 181 / 8, fly 249 / 0 against 256 / 0
     (`montecarlo_factors_lcp_s26sf05_{hop,traverse,fly}_gpu.json`). So hop's success
-    rises from 73 % to 90 % and its crashes fall from 6 % to 1.4 %, while traverse
+    rises from 73 % to 90 % and its crashes fall from 6 to 7 % to 1.2 to 1.6 %, while traverse
     loses 5 points, mostly trials that fly the approach instead of hopping it (fewer
     than 3 hops before the strip in 43 trials against 24; 41 % of the quarter with the
     fastest commands, 28 % of the quarter strongest against its model): the term
