@@ -190,7 +190,17 @@ class MPCConfig:
     robot stronger than its model: on hop's model-error arm (`montecarlo.factor_arms`
     "model", 12 seeds) two trials hover the whole run with it (seeds 2, 3) as without it
     (2, 11; T/W 1.10 and 1.17 of the model's;
-    `benchmarks/results/montecarlo_seeds_hop_model_tg01_cpu.json`);
+    `benchmarks/results/montecarlo_seeds_hop_model_tg01_cpu.json`). Again with the
+    state filter and the capture term, where traverse's crashes were the robots weaker
+    than their model: rate 0.1, seeds 0 to 255 of the default distributions, one NVIDIA
+    H100, successes / crashes traverse 161 / 25 against 170 / 16 (crashes 20 with it
+    alone, 11 without it alone, p = 0.15; keep-out violations 20 against 7), hop
+    236 / 10 against 230 / 3 (p = 0.09)
+    (`benchmarks/results/montecarlo_factors_lcp_s26tg01_{traverse,hop}_gpu.json`, made by
+    `python benchmarks/montecarlo_factors.py --trials 256 --scenarios traverse --arms
+    all --batch 256 --save-reports --mpc thrust_gain_rate=0.1`, against the arm
+    `cap=10000` of `montecarlo_factors_lcp_s26sf05k_{traverse,hop}_gpu.json`): more
+    crashes, not fewer;
     return_time [s], return_speed [m/s]: the horizontal reference velocity gains the
     robot's offset from the reference's first knot over return_time, at most
     return_speed (0: off), so the plan that heads back to a hold point at that speed
