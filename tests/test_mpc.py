@@ -193,6 +193,34 @@ def test_controller_estimates_the_thrust_gain_in_flight(params):
                                np.asarray(x1), atol=1e-12)
 
 
+def test_state_filter_blends_velocity_and_rate_in_flight(params, controller):
+    """The default `state_filter` (0, 0, 0.5, 0.5): on a regular tick in flight the state
+    the plan starts from has the velocity and body rate halfway between the measurement
+    and the last plan's knot 1, the measured position and attitude; on an irregular tick
+    the measurement as it is."""
+    assert controller.config.state_filter == (0.0, 0.0, 0.5, 0.5)
+    task = _hover_task(params)
+    dt = controller.config.dt
+    cs = controller.init(task, state.make_state((0.0, 0.0, 1.5)), 0.0)
+    model = cs.X[1]
+    dv, dw = np.array([0.1, -0.2, 0.05]), np.array([0.2, 0.0, -0.1])
+    measured = state.replace(model, position=state.position(model) + 0.01,
+                             velocity=state.velocity(model) + dv,
+                             body_rate=state.body_rate(model) + dw)
+    check = controller.check_inputs(task, measured, dt, dt, cs)
+    out = controller.filter(task, check, measured, dt, cs)
+    np.testing.assert_allclose(state.velocity(out), state.velocity(model) + 0.5 * dv,
+                               atol=1e-12)
+    np.testing.assert_allclose(state.body_rate(out), state.body_rate(model) + 0.5 * dw,
+                               atol=1e-12)
+    np.testing.assert_allclose(state.position(out), state.position(measured), atol=1e-12)
+    np.testing.assert_allclose(state.quaternion(out), state.quaternion(measured),
+                               atol=1e-12)
+    late = controller.filter(task, controller.check_inputs(task, measured, 2 * dt, 2 * dt,
+                                                           cs), measured, 2 * dt, cs)
+    np.testing.assert_array_equal(np.asarray(late), np.asarray(measured))
+
+
 def test_hover_tick_is_ok_and_holds_weight(params, controller, step):
     task = _hover_task(params)
     x = state.make_state((0.0, 0.0, 1.5))
