@@ -7,14 +7,16 @@
     python benchmarks/montecarlo_factors.py --scenarios hop --arms all \
         --mpc "cold_starts=(1.0,0.0)" --knobs default cap=3000       # another controller
     python benchmarks/montecarlo_factors.py --scenarios hop --sim attitude_filter=0.2
+    python benchmarks/montecarlo_factors.py --scenarios hop --seeds 5 17 142  # these seeds
     python benchmarks/montecarlo_factors.py --smoke                   # 2 short trials
 
 For each scenario, runs `montecarlo.run` once per arm of `montecarlo.factor_arms()`:
 "mean" (no draws; the loop's mean latency and rotor lag, which the controller assumes),
 one arm per group of `montecarlo.FACTOR_GROUPS` (model error, timing, noise, start,
 push, command) drawn alone on top of "mean", and "all" (the default distributions).
-Every arm runs the same controller, trial length and seeds 0 .. trials - 1 with one
-compiled batch (`montecarlo.Runner`), so the arms differ by their draws alone. With
+Every arm runs the same controller, trial length and seeds 0 .. trials - 1 (--seeds:
+the listed ones) with one compiled batch (`montecarlo.Runner`), so the arms differ by
+their draws alone. With
 --knobs, every seed of an arm runs once per weight setting (`task.Weights.tuned` knobs,
 traced, so one compiled batch holds them side by side; "default" is
 `Weights.default()`); --mpc FIELD=VALUE items replace `MPCConfig` fields of the
@@ -53,6 +55,9 @@ def main(argv=None):
     parser = add_output_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     arms = list(montecarlo.factor_arms())
     parser.add_argument("--trials", type=int, default=256)
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="run these seeds instead of 0 .. trials - 1 (e.g. an earlier "
+                             "run's failed seeds)")
     parser.add_argument("--plant", choices=sorted(KINDS), default="lcp")
     parser.add_argument("--scenarios", nargs="+", default=["hop", "fly", "traverse"])
     parser.add_argument("--arms", nargs="+", choices=arms, default=arms)
@@ -69,14 +74,15 @@ def main(argv=None):
                              "to --out")
     args = parser.parse_args(argv)
     settings = {text: weight_setting(text) for text in args.knobs}
-    trials = 2 if args.smoke else args.trials
+    seeds = args.seeds[:2] if args.smoke and args.seeds else args.seeds
+    trials = len(seeds) if seeds else 2 if args.smoke else args.trials
     args.out = output_dir(args)
     dist = montecarlo.Distributions()
     sim_options = config_overrides(args.sim, sim.SimConfig)
     config = montecarlo.loop_config(plant_kind=KINDS[args.plant](), **sim_options)
     overrides = config_overrides(args.mpc)
     controller = montecarlo.harness_controller(dist, **overrides)
-    out = {"plant": args.plant, "trials": trials, "mpc_options": overrides,
+    out = {"plant": args.plant, "trials": trials, "seeds": seeds, "mpc_options": overrides,
            "sim_options": sim_options, "arms": {
         name: {f: getattr(d, f) for g in montecarlo.FACTOR_GROUPS.values() for f in g}
         for name, d in montecarlo.factor_arms(dist).items() if name in args.arms},
@@ -94,7 +100,8 @@ def main(argv=None):
                                  montecarlo.factor_arms(dist)[arm], args.batch,
                                  progress=progress_printer(f"{name} {arm}", "runs"),
                                  runner=runner,
-                                 weights=variants if len(variants) > 1 else None)
+                                 weights=variants if len(variants) > 1 else None,
+                                 seeds=seeds)
             parts = montecarlo.split_variants(rep, len(variants))
             if args.save_reports:
                 save_report(rep, args.out,

@@ -445,6 +445,11 @@ def _energy_jvp(primals, tangents):
     return value, sum(dots, jnp.zeros_like(value))
 
 
+# [m/s] below this reference speed the capture term's along-track factor fades out
+# (`task.Weights`): the direction of a still reference is not defined
+CAPTURE_SPEED_FLOOR = 0.05
+
+
 @functools.lru_cache(maxsize=16)
 def make_problem(config: MPCConfig) -> ilqr.Problem:
     """The iLQR `Problem` of the MPC (static in config; everything else in `ProblemData`).
@@ -467,11 +472,14 @@ def make_problem(config: MPCConfig) -> ilqr.Problem:
     def terminal_residual(x, data: ProblemData):
         w = data.task.weights
         ref = data.X_ref[config.horizon]
-        tau = w.capture[1]
-        capture = (state.position(x) - state.position(ref)
-                   + tau * (state.velocity(x) - state.velocity(ref)))[:2]
+        weight, tau, along = w.capture[0], w.capture[1], w.capture[2]
+        e = (state.position(x) - state.position(ref)
+             + tau * (state.velocity(x) - state.velocity(ref)))[:2]
+        v_ref = state.velocity(ref)[:2]
+        d = v_ref / jnp.maximum(jnp.linalg.norm(v_ref), CAPTURE_SPEED_FLOOR)
+        capture = e + (jnp.sqrt(along) - 1.0) * (e @ d) * d  # task.Weights: P e
         return jnp.concatenate([jnp.sqrt(w.terminal) * residual(x, config.horizon, data),
-                                jnp.sqrt(2.0 * w.capture[0]) * capture])
+                                jnp.sqrt(2.0 * weight) * capture])
 
     def dynamics_fn(x, u, k, data: ProblemData):
         x_next, _ = contact.actuated_step(data.task.params, x,

@@ -40,12 +40,17 @@ class Weights:
     ds m, dv (3) m/s, d_omega (3) rad/s body, ds_dot m/s] (`state.tangent` builds it by
     name); energy: Q_E [1/J^2]; control (5,): diagonal of R on u - u_idle [N, rad];
     terminal (15,): factors on the diagonal of Q_x (14 entries) and on Q_E (last entry)
-    at knot N (`terminal_factors` builds it by name); capture (2,): [weight 1/m^2,
-    time constant tau s] of the terminal capture term weight * |p_xy + tau v_xy -
-    (p_ref_xy + tau v_ref_xy)|^2 at knot N, which stands for the hops beyond the
-    horizon: it prices the position error the robot will have about tau later, so a
-    robot that ends the horizon moving towards its reference at |error| / tau pays
-    nothing and one moving away pays for its error and its speed together.
+    at knot N (`terminal_factors` builds it by name); capture (3,): [weight 1/m^2,
+    time constant tau s, along-track factor a] of the terminal capture term
+    weight * |P e|^2 at knot N, e = p_xy + tau v_xy - (p_ref_xy + tau v_ref_xy),
+    which stands for the hops beyond the horizon: it prices the position error the
+    robot will have about tau later, so a robot that ends the horizon moving towards
+    its reference at |error| / tau pays nothing and one moving away pays for its error
+    and its speed together. P = I + (sqrt(a) - 1) d d^T weighs the error along the
+    reference's horizontal velocity a times the error across it, d = v_ref_xy /
+    max(|v_ref_xy|, `mpc.CAPTURE_SPEED_FLOOR`) (so a still reference, hop's and hover's, is weighed
+    alike in every direction, and the factor fades in below that speed). a = 1 (the
+    default): isotropic.
 
     The capture term is on by default since the velocity filter (`WEIGHT_KNOBS` "cap"
     10000 / m^2, "tau" 0.5 s; it was off). With the terminal position (3000 / m^2) and
@@ -124,7 +129,7 @@ class Weights:
     control: jnp.ndarray
     terminal: jnp.ndarray
     capture: jnp.ndarray = dataclasses.field(default_factory=lambda: np.array(
-        [WEIGHT_KNOBS["cap"], WEIGHT_KNOBS["tau"]], float))
+        [WEIGHT_KNOBS["cap"], WEIGHT_KNOBS["tau"], WEIGHT_KNOBS["capal"]], float))
 
     @staticmethod
     def default() -> Weights:
@@ -187,7 +192,8 @@ class Weights:
         weights of Q_x; R, vane: thrust and vane-angle weights; QE: Q_E; term: terminal
         factor of every other entry; tatt: terminal factor of roll-pitch and their rates;
         tpos, tvel: terminal factors of x-y position and velocity (None: `term`); cap,
-        tau: the terminal capture term's weight and time constant (`Weights`); yaw,
+        tau, capal: the terminal capture term's weight, time constant and along-track
+        factor (`Weights`); yaw,
         yawrate: the yaw and yaw-rate weights of Q_x. Heights and the leg keep their
         weights. Weights are traced, so a sweep over knobs
         shares one compiled controller (benchmarks/gait_sweep.py,
@@ -211,13 +217,13 @@ class Weights:
         control = np.full(5, float(k["vane"]))  # u = [T_p, alpha_1..4]
         control[0] = k["R"]
         return Weights(q_x, np.asarray(float(k["QE"])), control, terminal,
-                       np.array([k["cap"], k["tau"]], float))
+                       np.array([k["cap"], k["tau"], k["capal"]], float))
 
 
 # the knobs of `Weights.tuned` and their values in `Weights.default()`
 WEIGHT_KNOBS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 30.0, "R": 0.02,
                 "vane": 1.0, "QE": 3.0, "term": 10.0, "tatt": 50.0, "tpos": 50.0,
-                "tvel": 200.0, "cap": 10000.0, "tau": 0.5,
+                "tvel": 200.0, "cap": 10000.0, "tau": 0.5, "capal": 1.0,
                 "yaw": 2.0, "yawrate": 5.0}
 
 
@@ -398,7 +404,7 @@ class Task:
             raise ValueError("Reference: every entry must be finite")
         w = self.weights
         shapes = {"state": (state.NDX,), "energy": (), "control": (actuation.NU,),
-                  "terminal": (state.NDX + 1,), "capture": (2,)}
+                  "terminal": (state.NDX + 1,), "capture": (3,)}
         for name, shape in shapes.items():
             value = np.asarray(getattr(w, name))
             if value.shape != shape:

@@ -97,13 +97,44 @@ def test_cost_is_the_papers_objective(params, controller):
     ref = np.asarray(data.X_ref[-1])
     e = lambda tau: (np.asarray(state.position(x)) - state.position(ref)
                      + tau * (np.asarray(state.velocity(x)) - state.velocity(ref)))[:2]
-    weight, tau = np.asarray(w.capture, float)  # the default's
+    weight, tau, _ = np.asarray(w.capture, float)  # the default's (along-track 1)
     assert float(prob.terminal(x, data)) == pytest.approx(
         termN + weight * e(tau) @ e(tau), rel=1e-12)
     cap = dataclasses.replace(task, weights=task_lib.Weights.tuned(cap=30.0, tau=0.4))
     data_cap = controller.problem_data(cap, 0.0, jnp.float64)
     assert float(prob.terminal(x, data_cap)) == pytest.approx(
         termN + 30.0 * e(0.4) @ e(0.4), rel=1e-12)
+    # a still reference: the along-track factor changes nothing
+    still = dataclasses.replace(task, weights=task_lib.Weights.tuned(capal=0.1))
+    assert float(prob.terminal(x, controller.problem_data(still, 0.0, jnp.float64))
+                 ) == pytest.approx(float(prob.terminal(x, data)), rel=1e-12)
+
+
+def test_capture_term_weighs_the_along_track_error_by_its_factor(params, controller):
+    """On a reference moving at 0.3 m/s along (0.6, 0.8), the capture term is
+    weight * (a e_along^2 + e_across^2), e in the reference's frame (`task.Weights`)."""
+    direction = np.array([0.6, 0.8, 0.0])
+    ref = task_lib.waypoints([0.0, 10.0], [[0.0, 0.0, 1.5], list(3.0 * direction + [0, 0, 1.5])],
+                             task_lib.rest_energy(params, 1.5))
+    x = state.make_state((0.1, -0.2, 1.3), quat.normalize(jnp.array([1.0, 0.1, -0.2, 0.3])),
+                         0.01, (0.3, 0.1, -0.2), (0.2, -0.1, 0.4), 0.1)
+    terminal = {}
+    for along in (1.0, 0.25, 0.0):
+        task = task_lib.Task(ref, task_lib.obstacles(()), terrain.flat(),
+                             task_lib.Weights.tuned(capal=along), params)
+        data = controller.problem_data(task, 0.0, jnp.float64)
+        terminal[along] = float(controller.problem.terminal(x, data))
+        X_N = np.asarray(data.X_ref[-1])
+    np.testing.assert_allclose(state.velocity(X_N), 0.3 * direction, atol=1e-12)
+    weight, tau = task_lib.WEIGHT_KNOBS["cap"], task_lib.WEIGHT_KNOBS["tau"]
+    e = (np.asarray(state.position(x)) - state.position(X_N)
+         + tau * (np.asarray(state.velocity(x)) - state.velocity(X_N)))[:2]
+    e_along = e @ direction[:2]
+    e_across = e @ np.array([-0.8, 0.6])
+    rest = terminal[1.0] - weight * (e_along**2 + e_across**2)
+    assert terminal[0.25] == pytest.approx(
+        rest + weight * (0.25 * e_along**2 + e_across**2), rel=1e-10)
+    assert terminal[0.0] == pytest.approx(rest + weight * e_across**2, rel=1e-10)
 
 
 def test_keep_out_matches_geometry(params):
