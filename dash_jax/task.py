@@ -84,6 +84,16 @@ class Weights:
     before the strip, 11 after; hop's effort 15.1 % of hovering;
     `benchmarks/results/scenarios_lcp_cpu.json`).
 
+    The along-track factor was tried for traverse's approach (the term prices the
+    along-track error the hops lose at speed, and flight keeps up) and left at 1: on
+    this 2-core CPU, seeds 0 to 47, a = 0.3 gave 26 / 2 and a = 0 28 / 4 against
+    33 / 0 (`benchmarks/results/montecarlo_factors_lcp_s27capal_traverse48_cpu.json`,
+    `python benchmarks/montecarlo_factors.py --trials 48 --scenarios traverse --arms
+    all --knobs capal=0.3 capal=0 --save-reports`): fewer trials flew the approach (3
+    with fewer than 3 hops before the strip at a = 0 against 9), more missed their
+    speed windows (15 against 6) and crashed; hop and hover, still references, are
+    unchanged by construction.
+
     History: with 10000 and without the filter the ideal-loop traverse (the README's
     first command) flew on after the strip, 0 hops after it (326 N s of injected
     effort), failing its check; with the minimum-thrust start as well
