@@ -329,7 +329,7 @@ def evaluate(name: str, trial: Trial, sc, result: sim.SimResult) -> dict:
             "factors": trial.factors,
             "metrics": {**{k: summary[k] for k in (
                 "hops_per_s", "max_tilt_deg", "max_yaw_rate_radps", "horizontal_drift_m",
-                "recentre_error_m",
+                "recentre_error_m", "hop_gap_after_push_s",
                 "steady_position_error_m", "steady_velocity_rms_mps",
                 "recovered_velocity_rms_mps",
                 "keep_out_violation_m", "min_body_clearance_m", "injected_effort_Ns",

@@ -187,8 +187,9 @@ def evaluate(name: str, result: sim.SimResult, scenario: Scenario,
     run's plant gave (default: those of the scenario's plant; infinite entries are the
     plant's padding)."""
     summary = metrics.summarize(result)
-    summary.update(recentre(result, scenario.plant.push_times if push_times is None
-                            else push_times))
+    pushes = scenario.plant.push_times if push_times is None else push_times
+    summary.update(recentre(result, pushes))
+    summary["hop_gap_after_push_s"] = hop_gap_after_push(result, pushes)
     if name == "traverse":
         summary.update(phases_around(result, scenario))
         summary.update(metrics.speed_windows(result, scenario.task.terrain,
@@ -212,6 +213,22 @@ def recentre(result: sim.SimResult, push_times=()) -> dict:
     return {"recentre_from_s": since,
             "recentre_error_m": metrics.settle_error(result, since),
             "recovered_velocity_rms_mps": metrics.velocity_rms(result, steady)}
+
+
+def hop_gap_after_push(result: sim.SimResult, push_times=()) -> float:
+    """[s] The longest time without a touchdown (`metrics.contact_phases`) from the last
+    of push_times (infinite entries ignored; none: the start) to the end of the run:
+    the robustness issue's "hopping resumes within 2 s after a disturbance", measured
+    directly. A robot that hovers from the push to the end scores the time from its
+    last touchdown (or the push) to the end; one that hops on at 0.6 s per hop, 0.6.
+    Reported, not a check: hop's acceptance check is the rate (`HOP_RATE`) over the
+    whole run, which a flight of about 2 s after a hard push already fails."""
+    t = np.asarray(result.t, float)
+    times = np.asarray(push_times, float).reshape(-1)
+    since = max([float(t[0])] + [float(v) for v in times if np.isfinite(v)])
+    touchdowns = t[metrics.contact_phases(result.mode, result.plant_dt)]
+    marks = np.concatenate([[since], touchdowns[touchdowns > since], [t[-1]]])
+    return float(np.max(np.diff(marks)))
 
 
 HOP_RATE = 1.5  # [hops/s] hopping in place: 15 hops in 10 s (about 0.6 s per hop)

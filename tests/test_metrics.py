@@ -155,6 +155,28 @@ def test_recentre_error_counts_only_from_three_seconds_after_the_last_push():
     assert not scenarios.check("hop", s)[name][1]
 
 
+def test_hop_gap_after_push_is_the_longest_time_without_a_touchdown():
+    """Hops every 0.6 s (0.15 s stance, 0.45 s flight), then a push at 4.0 s and 1.8 s
+    of flight before the next touchdown at 6.0 s, then hops again: the gap after the push
+    is 6.0 - 4.2 = 1.8 s (the touchdown at 4.2 s comes 0.2 s after the push), the gap
+    over the whole run without the push the same; hovering after its touchdown at 6.6 s
+    to the end (10 s), 3.4 s."""
+    from dash_jax import scenarios
+    r = _Result(T=2000)  # 10 s
+    t = r.t
+    starts = [s for s in np.arange(0.6, 10.0, 0.6) if not 4.3 < s < 6.0] + [6.0]
+    for s in starts:
+        r.mode[(t >= s - 1e-9) & (t < s + 0.15 - 1e-9)] = 1
+    touchdowns = t[metrics.contact_phases(r.mode, r.plant_dt)]
+    np.testing.assert_allclose(touchdowns[:7], [0.6, 1.2, 1.8, 2.4, 3.0, 3.6, 4.2], atol=1e-9)
+    assert scenarios.hop_gap_after_push(r, [4.0, np.inf]) == pytest.approx(1.8, abs=0.006)
+    assert scenarios.hop_gap_after_push(r, []) == pytest.approx(1.8, abs=0.006)
+    assert scenarios.hop_gap_after_push(r, [6.5]) == pytest.approx(0.6, abs=0.006)
+    r.mode[t >= 7.15] = 0  # hovers after its touchdown at 6.6 s
+    assert t[metrics.contact_phases(r.mode, r.plant_dt)][-1] == pytest.approx(6.6)
+    assert scenarios.hop_gap_after_push(r, [4.0]) == pytest.approx(3.4)
+
+
 def test_fly_velocity_check_starts_three_seconds_after_a_late_push():
     """An 8 s flight on its reference velocity but for a push at 4.5 s that leaves a
     0.4 m/s error for 0.5 s: the second half's RMS (0.14 m/s) fails the check, the RMS
