@@ -163,7 +163,13 @@ class MPCConfig:
     on the default distributions hop seeds 0 to 23 give 13 / 2 against 12 / 4
     (successes / crashes), but traverse 5 / 7 against 7 / 5, keep-out violations 11
     against 6 (`montecarlo_seeds_{hop,traverse}_cs10_00_cpu.json`): still not the
-    default. The tick costs more (`benchmarks/results/mpc_step_cpu.json`);
+    default. With the velocity filter and the capture term (2-core CPU, default
+    distributions): hop seeds 0 to 47 42 / 2 against 44 / 0; the 26 seeds that failed
+    hop on one H100 (`montecarlo_factors_lcp_s26sf05k_hop_gpu.json`) 12 / 1 against
+    9 / 2, seed 142's whole-run hover ended but the robots that fly about 2 s after a
+    hard push still did (`benchmarks/results/montecarlo_factors_lcp_s27cs10_00_{hop48,hopfail}_cpu.json`
+    against `montecarlo_factors_lcp_s26sf05_hop48_cpu.json`, `..._s27gap_hopfail_cpu.json`):
+    not the default. The tick costs more (`benchmarks/results/mpc_step_cpu.json`);
     cold_start_margin [cost units]: a cold start's plan replaces the warm start's only
     where it costs at least this much less (`Controller.best_start`): hysteresis for plan
     continuity, in the units of the task's cost (`task.Weights`). Without it the
