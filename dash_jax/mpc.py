@@ -167,9 +167,11 @@ class MPCConfig:
     distributions): hop seeds 0 to 47 42 / 2 against 44 / 0; the 26 seeds that failed
     hop on one H100 (`montecarlo_factors_lcp_s26sf05k_hop_gpu.json`) 12 / 1 against
     9 / 2, seed 142's whole-run hover ended but the robots that fly about 2 s after a
-    hard push still did (`benchmarks/results/montecarlo_factors_lcp_s27cs10_00_{hop48,hopfail}_cpu.json`
-    against `montecarlo_factors_lcp_s26sf05_hop48_cpu.json`, `..._s27gap_hopfail_cpu.json`):
-    not the default. The tick costs more (`benchmarks/results/mpc_step_cpu.json`);
+    hard push still did
+    (`benchmarks/results/montecarlo_factors_lcp_s27cs10_00_{hop48,hopfail}_cpu.json`
+    against `montecarlo_factors_lcp_s26sf05_hop48_cpu.json` and
+    `montecarlo_factors_lcp_s27gap_hopfail_cpu.json`): not the default. The tick costs
+    more (`benchmarks/results/mpc_step_cpu.json`);
     cold_start_margin [cost units]: a cold start's plan replaces the warm start's only
     where it costs at least this much less (`Controller.best_start`): hysteresis for plan
     continuity, in the units of the task's cost (`task.Weights`). Without it the
