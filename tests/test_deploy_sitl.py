@@ -108,11 +108,14 @@ def test_stack_hops_then_lands_and_disarms(tmp_path, cache):
     assert summary["hops"] >= 3, summary["hops"]
     assert summary["max_tilt_deg"] < 20.0
     assert summary["horizontal_drift_m"] < 0.2
-    # the MPC kept ticking all along (back to back when a tick is over its period, as
-    # on a loaded 2-core machine), and the replay's summary is the same kind as a sim's
+    # the MPC kept ticking all along the armed window (back to back when a tick is over
+    # its period, as on a loaded 2-core machine): no gap over the overrun limit from the
+    # window's start to its end. Not a tick count: that is a rate, which a loaded 2-core
+    # machine does not promise (65 ticks in 4 s once, against the 67 of half the rate).
+    # The replay's summary is the same kind as a sim's.
     t_ticks = data.ticks["t"][data.ticks["t"] <= 4.0]
-    assert t_ticks.size >= 0.5 * 4.0 / data.header["mpc_dt"]
-    assert np.max(np.diff(t_ticks)) < LIMITS["max_tick_ms"] * 1e-3
+    gaps = np.diff(np.concatenate([[0.0], t_ticks, [4.0]]))
+    assert np.max(gaps) < LIMITS["max_tick_ms"] * 1e-3, gaps.max()
     out = str(tmp_path / "replay")
     cli.main(["replay", run.deploy_log, "--out", out, "--no-plots"])
     stem = os.path.splitext(os.path.basename(run.deploy_log))[0]
