@@ -199,6 +199,13 @@ def evaluate(name: str, result: sim.SimResult, scenario: Scenario,
     return summary
 
 
+def last_push(push_times, start: float) -> float:
+    """[s] The latest of start and the finite entries of push_times (infinite entries
+    are the plant's padding)."""
+    times = np.asarray(push_times, float).reshape(-1)
+    return max([start] + [float(v) for v in times if np.isfinite(v)])
+
+
 def recentre(result: sim.SimResult, push_times=()) -> dict:
     """{"recentre_from_s", "recentre_error_m", "recovered_velocity_rms_mps"}: the
     horizontal error from the reference (`metrics.settle_error`) from `RECENTRE_TIME`
@@ -207,8 +214,7 @@ def recentre(result: sim.SimResult, push_times=()) -> dict:
     that time on: the steady velocity error once a push has had the time hopping in
     place gets to re-centre (a 0.5 m/s push late in a flight is a transient, not a
     steady error; `summarize`'s "steady_velocity_rms_mps" keeps the whole second half)."""
-    times = np.asarray(push_times, float).reshape(-1)
-    since = max([0.0] + [float(v) for v in times if np.isfinite(v)]) + RECENTRE_TIME
+    since = last_push(push_times, 0.0) + RECENTRE_TIME
     steady = max(since, 0.5 * float(np.asarray(result.t)[-1]))
     return {"recentre_from_s": since,
             "recentre_error_m": metrics.settle_error(result, since),
@@ -224,8 +230,7 @@ def hop_gap_after_push(result: sim.SimResult, push_times=()) -> float:
     Reported, not a check: hop's acceptance check is the rate (`HOP_RATE`) over the
     whole run, which a flight of about 2 s after a hard push already fails."""
     t = np.asarray(result.t, float)
-    times = np.asarray(push_times, float).reshape(-1)
-    since = max([float(t[0])] + [float(v) for v in times if np.isfinite(v)])
+    since = last_push(push_times, float(t[0]))
     touchdowns = t[metrics.contact_phases(result.mode, result.plant_dt)]
     marks = np.concatenate([[since], touchdowns[touchdowns > since], [t[-1]]])
     return float(np.max(np.diff(marks)))
