@@ -183,6 +183,19 @@ class MPCConfig:
     20 %) were tried and judged by the Monte Carlo harness: they undid the gain. 150
     by default, with the vane margin (see vane_margin: at 50 the margined plans took
     the hover start's flight on the traverse's approach and kept it);
+    cold_start_clearance [m]: how much of the keep-out margin a cold start's plan must
+    keep to replace the warm start's: its violation is measured against the true radius
+    plus this, the warm start's against the true radius (`Controller.best_start`). 0 by
+    default. Why it exists: a replay of a traverse trial with the minimum-thrust start
+    (seed 8, `cold_starts=(1.0, 0.0)`) took that start's plan where it entered the
+    margined radius by 0.084 to 0.100 m, within 0.02 m of the true one (2 iterations
+    do not enforce the margin), and the robot entered the keep-out 0.19 s after one such
+    switch. Traverse seeds 0 to 47 on this 2-core CPU, successes / crashes / trials with
+    a keep-out violation: that start alone 23 / 0 / 12 against 33 / 0 / 2 for the
+    default (seed by seed p = 0.013), with a clearance of 0.08 (the whole margin) 32 /
+    0 / 1 (`benchmarks/results/montecarlo_factors_lcp_s28{cs10_00,csc}_traverse48_cpu.json`
+    against `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, variant 1). With the
+    default hover start alone it was not measured;
     thrust_gain_rate: the step of the online thrust gain estimate (`estimation`; 0: off,
     the model's thrust as identified), thrust_gain_limits (k_min, k_max) its range.
     Off by default: the estimate is right (a fly run with a 10 % heavier robot settles at
@@ -364,6 +377,7 @@ class MPCConfig:
     actuation_latency: float = 0.0
     cold_starts: tuple = (1.0,)
     cold_start_margin: float = 150.0
+    cold_start_clearance: float = 0.0
     thrust_gain_rate: float = 0.0
     thrust_gain_limits: tuple = (0.8, 1.25)
     return_time: float = 0.0
@@ -388,7 +402,7 @@ class MPCConfig:
                  "a finite positive number")
         for name in ("tolerance", "keep_out_margin", "violation_tolerance",
                      "fallback_descent", "actuation_latency", "cold_start_margin",
-                     "return_time", "return_speed", "thrust_floor"):
+                     "cold_start_clearance", "return_time", "return_speed", "thrust_floor"):
             value = getattr(self, name)
             need(isinstance(value, (int, float)) and np.isfinite(value) and value >= 0, name,
                  "a finite number >= 0")
@@ -787,8 +801,12 @@ class Controller:
         warm start first): the cheapest of those that are finite and within
         `violation_tolerance` of every keep-out radius, the warm start's cost counted
         `cold_start_margin` lower; where none is feasible, the least violating finite
-        one."""
-        violation = jnp.maximum(sols.max_violation - self.config.keep_out_margin, 0.0)
+        one. A cold start's radius is the true one plus `cold_start_clearance`, the warm
+        start's the true one: a plan that replaces the running one must keep that much
+        of the keep-out margin."""
+        cfg = self.config
+        clearance = jnp.full_like(sols.max_violation, cfg.cold_start_clearance).at[0].set(0.0)
+        violation = jnp.maximum(sols.max_violation - cfg.keep_out_margin + clearance, 0.0)
         finite = ((sols.status != ilqr.ILQRStatus.NONFINITE) & jnp.isfinite(sols.cost)
                   & jnp.isfinite(violation))
         feasible = finite & (violation <= self.config.violation_tolerance)

@@ -182,6 +182,7 @@ def test_validation_errors(params, controller):
     ("mu_init", 0.0), ("actuation_latency", -0.001), ("actuation_latency", 0.05),
     ("cold_starts", (-1.0,)), ("cold_starts", [1.0]), ("cold_starts", (float("nan"),)),
     ("cold_start_margin", -0.1), ("cold_start_margin", float("inf")),
+    ("cold_start_clearance", -0.01),
     ("thrust_gain_rate", -0.1), ("thrust_gain_rate", 1.5), ("thrust_gain_limits", (1.1, 1.2)),
     ("thrust_gain_limits", (0.9,)), ("thrust_gain_limits", (0.0, 1.2)),
     ("return_time", -1.0), ("return_speed", float("nan")), ("vane_margin", 0.0),
@@ -495,6 +496,16 @@ def test_best_start_keeps_the_cheapest_feasible_solution():
     assert pick([500.0, warm - 0.01, 900.0], [0.0] * 3, [ok] * 3, controller=sticky) == 1
     assert pick([1.0, 2.0, 3.0], [0.3, 0.1, 0.2], [ok, ok, ok]) == 1
     assert pick([1.0, 2.0, 3.0], [0.3, 0.1, 0.2], [ok, bad, ok]) == 2
+    # cold_start_clearance c: a cold start must keep c of the margin (violation measured
+    # against the true radius plus c), the warm start is judged by the true radius
+    c = 0.05
+    strict = mpc.Controller(mpc.MPCConfig(cold_starts=(1.0, 0.5), cold_start_margin=0.0,
+                                          cold_start_clearance=c))
+    inside = tol - c + 0.005  # this deep into the true radius: too deep for a cold start
+    assert pick([5.0, 3.0, 1.0], [0.0, 0.0, inside], [ok] * 3) == 2
+    assert pick([5.0, 3.0, 1.0], [0.0, -c, inside], [ok] * 3, controller=strict) == 1
+    assert pick([5.0, 3.0, 1.0], [0.0, -c, inside - 0.01], [ok] * 3, controller=strict) == 2
+    assert pick([5.0, 3.0, 1.0], [tol, 0.0, inside], [ok] * 3, controller=strict) == 0
 
 
 def test_vane_margin_plans_with_weaker_vanes(params):
