@@ -27,7 +27,7 @@ fi
 
 # Lanes run one after the other (jobs 1) or side by side (jobs 2); inside a lane the
 # scripts run in order. Each entry: the script and its smoke arguments.
-lane_a=("mpc_profile.py" "mpc_step.py --dtypes float64" "scenarios.py")
+lane_a=("mpc_profile.py" "mpc_step.py --dtypes float64" "scenarios.py" "start_costs.py")
 lane_b=("contact_step.py --dtypes float64" "vs_crocoddyl.py"
         "gait_sweep.py --grid att=20,400 --obstacle" "deploy_loop.py"
         "montecarlo_scaling.py" "tick_compare.py")

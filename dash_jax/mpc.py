@@ -187,13 +187,16 @@ class MPCConfig:
     keep to replace the warm start's: its violation is measured against the true radius
     plus this, the warm start's against the true radius (`Controller.best_start`). 0 by
     default. Why it exists: a replay of a traverse trial with the minimum-thrust start
-    (seed 8, `cold_starts=(1.0, 0.0)`) took that start's plan where it entered the
-    margined radius by 0.084 to 0.100 m, within 0.02 m of the true one (2 iterations
-    do not enforce the margin), and the robot entered the keep-out 0.19 s after one such
-    switch. Traverse seeds 0 to 47 on this 2-core CPU, successes / crashes / trials with
-    a keep-out violation: that start alone 23 / 0 / 12 against 33 / 0 / 2 for the
-    default (seed by seed p = 0.013), with a clearance of 0.08 (the whole margin) 32 /
-    0 / 1 (`benchmarks/results/montecarlo_factors_lcp_s28{cs10_00,csc}_traverse48_cpu.json`
+    (seed 8, `cold_starts=(1.0, 0.0)`) took that start's plan 5 times where it entered
+    the margined radius by 0.084 to 0.100 m, within 0.02 m of the true one (2
+    iterations do not enforce the margin; 3 times the warm plan kept 0.064 m or more),
+    and the robot entered the keep-out 0.18 s after one such switch
+    (`benchmarks/results/start_costs_traverse8_choose_cpu.json`, `python
+    benchmarks/start_costs.py --scenario traverse --seed 8 --choose`). Traverse seeds 0
+    to 47 on this 2-core CPU, successes / crashes / trials with a keep-out violation:
+    that start alone 23 / 0 / 12 against 33 / 0 / 2 for the default (seed by seed
+    p = 0.013), with a clearance of 0.08 (the whole margin) 32 / 0 / 1
+    (`benchmarks/results/montecarlo_factors_lcp_s28{cs10_00,csc}_traverse48_cpu.json`
     against `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, variant 1). With the
     default hover start alone it was not measured;
     thrust_gain_rate: the step of the online thrust gain estimate (`estimation`; 0: off,
