@@ -57,23 +57,22 @@ class LoggingController(mpc.Controller):
     def best_start(self, sols):
         pool = sols if self.choose else jax.tree.map(lambda a: a[:self.compete], sols)
         kept = super().best_start(pool)
-        jax.debug.callback(self._record, sols.cost, sols.max_violation, kept)
+        feasible = self.start_feasibility(sols)[2]
+        jax.debug.callback(self._record, sols.cost, sols.max_violation, feasible, kept)
         return kept
 
-    def _record(self, cost, violation, kept):
-        self.rows.append((np.asarray(cost, float), np.asarray(violation, float), int(kept)))
+    def _record(self, cost, violation, feasible, kept):
+        self.rows.append((np.asarray(cost, float), np.asarray(violation, float),
+                          np.asarray(feasible, bool), int(kept)))
 
 
-def summarise(cost, violation, kept, contact, config: mpc.MPCConfig, t) -> list[dict]:
-    """Per start: the ticks at which it was feasible and cheaper than the kept plan by
-    more than the cold-start margin (it would have replaced a warm plan), with the
-    saving, and how many of those ticks the robot spent in flight."""
+def summarise(cost, feasible, kept, contact, config: mpc.MPCConfig, t) -> list[dict]:
+    """Per start: the ticks at which it was feasible (`mpc.Controller.start_feasibility`)
+    and cheaper than the kept plan by more than the cold-start margin (it would have
+    replaced a warm plan), with the saving, and how many of those ticks the robot spent
+    in flight."""
     ticks = np.arange(len(kept))
     kept_cost = cost[ticks, kept]
-    clearance = np.full(cost.shape[1], config.cold_start_clearance)
-    clearance[0] = 0.0  # as `mpc.Controller.best_start`: the warm start by the true radius
-    depth = violation - config.keep_out_margin + clearance
-    feasible = (depth <= config.violation_tolerance) & np.isfinite(cost)
     out = []
     for j in range(cost.shape[1]):
         saving = kept_cost - cost[:, j]
@@ -109,7 +108,8 @@ def main():
     loop = montecarlo.loop_config()
     result = sim.simulate(controller, sc.task, pl, x0, duration, loop, seed=args.seed,
                           conditions=cond)
-    cost, violation, kept = (np.array([r[i] for r in controller.rows]) for i in range(3))
+    cost, violation, feasible, kept = (np.array([r[i] for r in controller.rows])
+                                       for i in range(4))
     t = np.arange(len(kept)) * config.dt
     contact = np.asarray(result.mode).reshape(len(kept), -1).any(axis=1)
     keep_out = np.asarray(result.keep_out).reshape(len(kept), -1)
@@ -129,7 +129,7 @@ def main():
         "competing": len(config.cold_starts) + 1 if args.choose else controller.compete,
         "mpc_options": dataclasses.asdict(config) | {"contact": str(config.contact)},
         "checks": {k: bool(v["passed"]) for k, v in summary["checks"].items()},
-        "summary": summarise(cost, violation, kept, contact, config, t),
+        "summary": summarise(cost, feasible, kept, contact, config, t),
         "t": t.round(3).tolist(), "cost": cost.round(2).tolist(),
         "violation": violation.round(4).tolist(), "kept": kept.tolist(),
         "contact": contact.tolist(), "plant_keep_out": plant_keep_out.round(4).tolist(),

@@ -807,16 +807,22 @@ class Controller:
         one. A cold start's radius is the true one plus `cold_start_clearance`, the warm
         start's the true one: a plan that replaces the running one must keep that much
         of the keep-out margin."""
+        violation, finite, feasible = self.start_feasibility(sols)
+        discount = jnp.zeros_like(sols.cost).at[0].set(self.config.cold_start_margin)
+        score = jnp.where(feasible, sols.cost - discount, jnp.inf)
+        fallback = jnp.argmin(jnp.where(finite, violation, jnp.inf))
+        return jnp.where(jnp.any(feasible), jnp.argmin(score), fallback)
+
+    def start_feasibility(self, sols: ilqr.ILQRSolution):
+        """(violation [m], finite, feasible) per start (leading axis, the warm start
+        first), as `best_start` judges them: violation of the true radius, plus
+        `cold_start_clearance` for a cold start."""
         cfg = self.config
         clearance = jnp.full_like(sols.max_violation, cfg.cold_start_clearance).at[0].set(0.0)
         violation = jnp.maximum(sols.max_violation - cfg.keep_out_margin + clearance, 0.0)
         finite = ((sols.status != ilqr.ILQRStatus.NONFINITE) & jnp.isfinite(sols.cost)
                   & jnp.isfinite(violation))
-        feasible = finite & (violation <= self.config.violation_tolerance)
-        discount = jnp.zeros_like(sols.cost).at[0].set(self.config.cold_start_margin)
-        score = jnp.where(feasible, sols.cost - discount, jnp.inf)
-        fallback = jnp.argmin(jnp.where(finite, violation, jnp.inf))
-        return jnp.where(jnp.any(feasible), jnp.argmin(score), fallback)
+        return violation, finite, finite & (violation <= cfg.violation_tolerance)
 
     def choose_plan(self, sol: ilqr.ILQRSolution, usable, params: DashParams,
                     cs: ControllerState, thrust_gain=1.0) -> Plan:
