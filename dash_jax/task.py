@@ -151,15 +151,42 @@ class Weights:
         wins over hovering where contact is usable, while the energy target holds
         height in flight.
 
-        Roll and pitch weigh as much as 2.6 cm of position per degree (400 / rad^2), and
-        at the end of the horizon five times more than the rest (terminal 50 against
-        10). The terminal knot stands in for the cost beyond the 0.6 s horizon: the leg
-        is rigid in the body, so every touchdown turns forward speed into body pitch
-        rate (about v / 0.93 m, `notebooks/forward_hopping_pitch.ipynb`), which the
-        vanes must undo in the next flight with only 0.026 N m of moment per newton of
-        thrust. A plan that ends tilted or turning leaves a foot placement no later plan
-        can recover from; without these weights hopping at 0.3 m/s pitches over within
-        a few hops (`benchmarks/gait_sweep.py` sweeps them in closed loop).
+        Roll and pitch weigh as much as 7.1 cm of position per degree (1000 / rad^2 against
+        the position's 60 / m^2), and at the end of the horizon five times more than the
+        rest (terminal 50 against 10). The terminal knot stands in for the cost beyond the
+        0.6 s horizon: the leg is rigid in the body, so every touchdown turns forward speed
+        into body pitch rate (about v / 0.93 m, `notebooks/forward_hopping_pitch.ipynb`),
+        which the vanes must undo in the next flight with only 0.026 N m of moment per
+        newton of thrust. A plan that ends tilted or turning leaves a foot placement no
+        later plan can recover from; without these weights hopping at 0.3 m/s pitches over
+        within a few hops (`benchmarks/gait_sweep.py` sweeps them in closed loop).
+
+        The roll-pitch weight is 1000 / rad^2 (it was 400). Why: of 1000 hop trials of the
+        default distributions on one NVIDIA H100, 37 crashed, 34 of them after a push of 0.3
+        m/s or more (8.4 % of those trials), mostly robots short of their model's thrust
+        (`benchmarks/results/montecarlo_factors_lcp_s29def_hop1000_gpu.json`). A replay of
+        one (seed 796, a 0.49 m/s push in stance,
+        `benchmarks/results/start_costs_hop796_cpu.json`) launches towards the push, speeds
+        up to 1.6 m/s in the flight that follows, lands 1 m out, takes off 9 degrees tilted
+        and keeps tilting, 3.5 degrees a tick, to 86 degrees: the plans trade tilt for the
+        position, velocity and capture terms, which at that offset and speed outweigh the
+        tilt's cost many times over. On this 2-core CPU, those 37 seeds, successes /
+        crashes: 23 / 3 at 1000 against 12 / 18 at 400 (seed by seed 17 succeed at 1000
+        alone, 6 at 400 alone, p = 0.035; median largest tilt 9.5 against 54 degrees); a
+        roll-pitch rate weight of 30 gave 23 / 7, a capture weight of 3000 15 / 14
+        (`benchmarks/results/montecarlo_factors_lcp_s29knobs_hopcrash_cpu.json`, `python
+        benchmarks/montecarlo_factors.py --seeds <its seeds> --scenarios hop --arms all
+        --knobs default rate=30 att=1000 cap=3000` at 400). Unselected seeds do not change:
+        hop seeds 0 to 95 90 / 1 at both, the same trials failing
+        (`montecarlo_factors_lcp_s29att1000_hop96_cpu.json` against
+        `montecarlo_factors_lcp_s26sf05_hop48_cpu.json`, arm cap=10000, and
+        `montecarlo_factors_lcp_s28default_hop48to95_cpu.json`), traverse seeds 0 to 47 32 /
+        0 against 33 / 0, one trial apart
+        (`montecarlo_factors_lcp_s29att1000_traverse48_cpu.json` against
+        `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, arm cap=10000). The ideal loop
+        passes every check, hop unchanged (19 hops, 15.1 % of hovering's effort;
+        `benchmarks/results/scenarios_lcp_cpu.json`). Not yet measured at the issue's 1000
+        trials: no GPU could be started after the default's runs.
 
         The yaw rate weighs 5 / (rad/s)^2 (it was 0.2; yaw 2 / rad^2). Why: the hop
         trials that crashed did so 1.4 to 2.5 s after a push of 0.27 m/s or more, and a
@@ -231,7 +258,7 @@ class Weights:
 
 
 # the knobs of `Weights.tuned` and their values in `Weights.default()`
-WEIGHT_KNOBS = {"pos": 60.0, "att": 400.0, "rate": 10.0, "vel": 30.0, "R": 0.02,
+WEIGHT_KNOBS = {"pos": 60.0, "att": 1000.0, "rate": 10.0, "vel": 30.0, "R": 0.02,
                 "vane": 1.0, "QE": 3.0, "term": 10.0, "tatt": 50.0, "tpos": 50.0,
                 "tvel": 200.0, "cap": 10000.0, "tau": 0.5, "capal": 1.0,
                 "yaw": 2.0, "yawrate": 5.0}
