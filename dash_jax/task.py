@@ -183,7 +183,8 @@ class Weights:
         `montecarlo_factors_lcp_s28default_hop48to95_cpu.json`), traverse seeds 0 to 47 32 /
         0 against 33 / 0, one trial apart
         (`montecarlo_factors_lcp_s29att1000_traverse48_cpu.json` against
-        `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, arm cap=10000). The ideal loop
+        `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, arm cap=10000), fly seeds 0 to
+        31 31 / 0 at both (`montecarlo_factors_lcp_s29att_fly32_cpu.json`). The ideal loop
         passes every check, hop unchanged (19 hops, 15.1 % of hovering's effort;
         `benchmarks/results/scenarios_lcp_cpu.json`). Not yet measured at the issue's 1000
         trials: no GPU could be started after the default's runs.
