@@ -113,7 +113,14 @@ class MPCConfig:
     horizon N and dt [s] (paper: 20 x 0.03 s); iterations: iLQR iterations per tick (2:
     the Monte Carlo harness, 24 seeds of each scenario under the default distributions,
     found 2 as robust as 6, at a third of the tick:
-    `benchmarks/results/montecarlo_lcp_it{2,6}_cpu.json`); tolerance: the solve
+    `benchmarks/results/montecarlo_lcp_it{2,6}_cpu.json`; 1 iteration, today's other
+    defaults, hop seeds 0 to 95: 83 / 1 successes / crashes against 90 / 1, 11 trials
+    succeeding with 2 alone and 4 with 1 alone, p = 0.12,
+    `benchmarks/results/montecarlo_factors_lcp_s30it1_hop96_cpu.json`, made by `python
+    benchmarks/montecarlo_factors.py --trials 96 --scenarios hop --arms all --mpc
+    iterations=1`, against `..._s29att1000_hop96_cpu.json`; its tick took 0.59 times as
+    long, 100 replayed hop states interleaved in one process, a script not committed);
+    tolerance: the solve
     stops early once the expected cost decrease of a full step is below this (absolute,
     cost units); line_search: step lengths tried; contact: the model's time stepper (its
     rho is the gradient relaxation of Sec. V-C); al_penalty: keep-out penalty;
