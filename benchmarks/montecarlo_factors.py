@@ -8,6 +8,7 @@
         --mpc "cold_starts=(1.0,0.0)" --knobs default cap=3000       # another controller
     python benchmarks/montecarlo_factors.py --scenarios hop --sim attitude_filter=0.2
     python benchmarks/montecarlo_factors.py --scenarios hop --seeds 5 17 142  # these seeds
+    python benchmarks/montecarlo_factors.py --scenarios traverse --traverse-accel 0.4
     python benchmarks/montecarlo_factors.py --smoke                   # 2 short trials
 
 For each scenario, runs `montecarlo.run` once per arm of `montecarlo.factor_arms()`:
@@ -21,7 +22,9 @@ their draws alone. With
 traced, so one compiled batch holds them side by side; "default" is
 `Weights.default()`); --mpc FIELD=VALUE items replace `MPCConfig` fields of the
 harness's controller for every arm, --sim FIELD=VALUE items `sim.SimConfig` fields of
-its loop (`montecarlo.loop_config`). Writes
+its loop (`montecarlo.loop_config`), --traverse-accel the traverse reference's speed-up
+from rest (it sets `scenarios.TRAVERSE_ACCEL`, the default of `scenarios.traverse`, for
+the run). Writes
 benchmarks/results/montecarlo_factors_<plant>_<backend>.json (--tag: a suffix),
 rewritten after every arm: per scenario, setting and arm the success and crash rates
 with 95 % intervals, the failed checks, the crash reasons and the wall time
@@ -47,7 +50,7 @@ from montecarlo_baseline import (  # noqa: E402
     weight_setting,
 )
 
-from dash_jax import montecarlo, sim  # noqa: E402
+from dash_jax import montecarlo, scenarios, sim  # noqa: E402
 from dash_jax import task as task_lib  # noqa: E402
 
 
@@ -68,11 +71,16 @@ def main(argv=None):
                         help="MPCConfig overrides of the harness's controller, every arm")
     parser.add_argument("--sim", nargs="*", default=[], metavar="FIELD=VALUE",
                         help="sim.SimConfig overrides of the harness's loop, every arm")
+    parser.add_argument("--traverse-accel", type=float, default=None, metavar="A",
+                        help="the traverse reference speeds up from rest at A [m/s^2] "
+                             f"(default scenarios.TRAVERSE_ACCEL, {scenarios.TRAVERSE_ACCEL})")
     parser.add_argument("--tag", default="", help="suffix of the JSON name")
     parser.add_argument("--save-reports", action="store_true",
                         help="also write each scenario and arm's per-trial report, gzipped, "
                              "to --out")
     args = parser.parse_args(argv)
+    if args.traverse_accel is not None:
+        scenarios.TRAVERSE_ACCEL = args.traverse_accel
     settings = {text: weight_setting(text) for text in args.knobs}
     seeds = args.seeds[:2] if args.smoke and args.seeds else args.seeds
     trials = len(seeds) if seeds else 2 if args.smoke else args.trials
@@ -83,7 +91,8 @@ def main(argv=None):
     overrides = config_overrides(args.mpc)
     controller = montecarlo.harness_controller(dist, **overrides)
     out = {"plant": args.plant, "trials": trials, "seeds": seeds, "mpc_options": overrides,
-           "sim_options": sim_options, "arms": {
+           "sim_options": sim_options, "traverse_accel": scenarios.TRAVERSE_ACCEL,
+           "arms": {
         name: {f: getattr(d, f) for g in montecarlo.FACTOR_GROUPS.values() for f in g}
         for name, d in montecarlo.factor_arms(dist).items() if name in args.arms},
         "knobs": settings, "scenarios": {}}

@@ -5,6 +5,7 @@
     python benchmarks/scenarios.py --smoke         # 0.3 s of each, JSON to a temp folder
     python benchmarks/scenarios.py --mpc thrust_floor=6.0  # MPCConfig() but that field
     python benchmarks/scenarios.py --only traverse --knobs cap=3000  # other cost weights
+    python benchmarks/scenarios.py --only traverse --traverse-accel 0.4  # reference ramp
 
 Writes benchmarks/results/scenarios_<plant>[_<field><value>...][_<knob><value>...]_<backend>.json
 (--knobs: every scenario's weights `task.Weights.tuned` with those knobs): for each
@@ -50,8 +51,13 @@ def main(argv=None):
     parser.add_argument("--knobs", default="default",
                         help='cost weights: "default" or knob=value,... (task.Weights.tuned); '
                              "the file name gains _<knob><value>")
+    parser.add_argument("--traverse-accel", type=float, default=None, metavar="A",
+                        help="the traverse reference speeds up from rest at A [m/s^2] "
+                             "(scenarios.traverse's accel; default scenarios.TRAVERSE_ACCEL); "
+                             "the file name gains _traverse_accel<A>")
     args = parser.parse_args(argv)
     extra = config_overrides(args.mpc)
+    accel = {} if args.traverse_accel is None else {"traverse_accel": args.traverse_accel}
     knobs = weight_setting(args.knobs)
     params = DashParams.default().validate()
     controller = mpc.Controller(mpc.MPCConfig(**extra))
@@ -61,10 +67,13 @@ def main(argv=None):
     out = {"mpc_config": {"horizon": controller.config.horizon, "dt": controller.config.dt,
                           "iterations": controller.config.iterations},
            "mpc_overrides": extra, "weight_knobs": knobs,
+           "traverse_accel": (scenarios.TRAVERSE_ACCEL if args.traverse_accel is None
+                              else args.traverse_accel),
            "plant": args.plant, "plant_dt": config.plant_dt, "scenarios": {}}
     for name in args.only:
         duration = 0.3 if args.smoke else DURATIONS[name]
-        sc = scenarios.SCENARIOS[name](params, duration=duration)
+        kwargs = {"accel": args.traverse_accel} if name == "traverse" and accel else {}
+        sc = scenarios.SCENARIOS[name](params, duration=duration, **kwargs)
         if knobs:
             sc = dataclasses.replace(sc, task=dataclasses.replace(
                 sc.task, weights=task_lib.Weights.tuned(**knobs)))
@@ -83,8 +92,8 @@ def main(argv=None):
         ratio = hop["injected_effort_Ns"] / hover["injected_effort_Ns"]
         out["compare"] = {"duration_s": hop["duration_s"], "ratio": ratio,
                           "paper_ratio": PAPER_RATIO, "passed": ratio <= PAPER_RATIO}
-    write(f"scenarios_{args.plant}" + overrides_suffix(extra) + overrides_suffix(knobs), out,
-          args)
+    write(f"scenarios_{args.plant}" + overrides_suffix(extra) + overrides_suffix(knobs)
+          + overrides_suffix(accel), out, args)
 
 
 if __name__ == "__main__":

@@ -206,7 +206,7 @@ def scenario_kwargs(args, name, duration=None) -> dict:
     if name in ("fly", "traverse") and args.speed is not None:
         kwargs["speed"] = args.speed
     if name == "traverse":
-        for key in ("obstacle_x", "strip_length", "strip_width"):
+        for key in ("obstacle_x", "strip_length", "strip_width", "accel"):
             if getattr(args, key) is not None:
                 kwargs[key] = getattr(args, key)
         # the default layout's lead at any --speed (`scenarios.traverse_layout`)
@@ -344,6 +344,9 @@ def _add_sim_options(p, default_duration):
                    help="strip length along x [m] (traverse)")
     p.add_argument("--strip-width", type=float, default=None,
                    help="strip width [m] (traverse)")
+    p.add_argument("--accel", type=float, default=None,
+                   help="the reference speeds up from rest at this rate [m/s^2] "
+                        "(traverse; default scenarios.TRAVERSE_ACCEL, 0: a step)")
     p.add_argument("--push", type=float, nargs=4, action="append",
                    metavar=("T", "DVX", "DVY", "DVZ"), help="velocity push at time T")
     p.add_argument("--seed", type=int, default=0)
@@ -388,8 +391,10 @@ def _montecarlo(args) -> int:
     _setup(args)
     import jax
 
-    from dash_jax import montecarlo, plots
+    from dash_jax import montecarlo, plots, scenarios
 
+    if args.accel is not None:  # every trial's traverse (`montecarlo.build`) and replay
+        scenarios.TRAVERSE_ACCEL = args.accel
     out = os.path.join(args.out, "montecarlo")
     if args.replay is not None:
         return _replay(args, out)

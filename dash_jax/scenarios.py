@@ -30,6 +30,7 @@ CRUISE_HEIGHT = 1.5  # [m] base height of hover and flight
 DURATIONS = {"hop": 10.0, "hover": 8.0, "fly": 8.0, "traverse": 14.0}  # [s] defaults
 # the default traverse: command [m/s], strip centre [m] and length [m]
 TRAVERSE_DEFAULTS = {"speed": 0.3, "obstacle_x": 2.0, "strip_length": 0.3}
+TRAVERSE_ACCEL = 0.0  # [m/s^2] the traverse reference's speed-up from rest (`traverse`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,7 +93,8 @@ def traverse(params: DashParams, duration: float = DURATIONS["traverse"],
              speed: float = TRAVERSE_DEFAULTS["speed"],
              obstacle_x: float = TRAVERSE_DEFAULTS["obstacle_x"],
              strip_length: float = TRAVERSE_DEFAULTS["strip_length"], strip_width: float = 2.4,
-             strip_height: float = 0.05, start_velocity=(0.0, 0.0, 0.0)) -> Scenario:
+             strip_height: float = 0.05, start_velocity=(0.0, 0.0, 0.0),
+             accel: float | None = None) -> Scenario:
     """Hop at `speed` along x across a strip the robot may not land on (a low platform
     `strip_length` x `strip_width` x `strip_height` m centred at x = obstacle_x), too
     wide to hop around: the robot must fly over it.
@@ -102,11 +104,34 @@ def traverse(params: DashParams, duration: float = DURATIONS["traverse"],
     strip is allowed while the body may pass just above its hopping apex. A zone on the
     strip itself would have to reach far above it to cover its ends, and a plan facing
     such a hill hops along its side or around it instead of over it.
+
+    The reference speeds up from rest at `accel` [m/s^2] (default `TRAVERSE_ACCEL`;
+    0: a step to `speed` at t = 0; `task.velocity_command`). Why a ramp: a hopping
+    robot changes its speed at touchdowns, and against a step to a fast command the
+    plans fly to catch up with a reference that runs 0.1 to 0.37 m ahead (a replay of
+    Monte Carlo seed 18, 0.47 m/s: flights of 1.8 and 2.4 s before the third touchdown
+    at 5 s; `python benchmarks/start_costs.py --scenario traverse --seed 18`), and
+    too few hops before the strip is the check fast commands fail most (81 of the 200
+    fastest of 1000 trials,
+    `benchmarks/results/montecarlo_factors_lcp_s29def_traverse1000_gpu.json`).
+    With 0.4 m/s^2, on this 2-core CPU, successes / crashes
+    (`benchmarks/results/montecarlo_factors_lcp_s30acc{0,04,04csc}_travfast48_cpu.json`,
+    `..._s30acc04_traverse48_cpu.json`; `python benchmarks/montecarlo_factors.py
+    --scenarios traverse --arms all --traverse-accel 0.4 --seeds ...`):
+    the first 48 seeds commanded above 0.38 m/s 33 / 2 against 20 / 1 (17 succeed with
+    it alone, 4 without it alone, p = 0.007; too few hops before 3 against 26), with the
+    minimum-thrust start as well (`MPCConfig` cold_starts (1.0, 0.0), clearance 0.08)
+    35 / 3; seeds 0 to 47 36 / 2 against 32 / 0 (p = 0.45; both crashes robots with
+    0.92 of their model's thrust-to-weight, pushed). But the ideal-loop traverse with it
+    crossed and then flew to the end (9 hops before, 0 after; with the minimum-thrust
+    start 4 and 10, every check passed), and crashes went 3 against 1 over the 95
+    seeds. So it is not the default: a 1000-trial run decides, with and without that
+    start (the GPU call that was to run them timed out).
     """
     z0 = float(dynamics.standing_height(params))
     energy = task_lib.hop_energy(params, HOP_APEX) + 0.5 * params.total_mass * speed**2
     ref = task_lib.velocity_command([0.0, 0.0, z0 + HOP_APEX / 2], [speed, 0.0, 0.0], 60.0,
-                               energy)
+                                    energy, accel=TRAVERSE_ACCEL if accel is None else accel)
     half = (strip_length / 2, strip_width / 2, strip_height / 2)
     ground = terrain.with_boxes([((obstacle_x, 0.0, strip_height / 2), half)])
     task = _task(params, ref, [strip_zone(obstacle_x, strip_length, strip_width)], ground)

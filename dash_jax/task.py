@@ -300,12 +300,32 @@ def position_hold(position, energy, yaw=0.0, waypoints: int = 2) -> Reference:
                      np.asarray(yaw, float), np.asarray(energy, float))
 
 
-def velocity_command(start, velocity, duration, energy, yaw=0.0, t0=0.0) -> Reference:
-    """Move from `start` (3,) at `velocity` (3,) [m/s] for `duration` [s] from t0, then hold."""
+def velocity_command(start, velocity, duration, energy, yaw=0.0, t0=0.0,
+                     accel=0.0) -> Reference:
+    """Move from `start` (3,) at `velocity` (3,) [m/s] for `duration` [s] from t0, then hold.
+
+    accel [m/s^2]: 0, the reference moves at `velocity` from t0 (a step from rest); > 0,
+    it speeds up from rest at about that rate, over t_r = |velocity| / accel, in two
+    segments at 1/4 and 3/4 of the speed, each t_r / 2 long (the path of a constant
+    acceleration through its three knots), and then moves at `velocity`, t_r / 2 behind
+    the step's path. Either way the reference has one shape per accel > 0 or = 0 (4 or
+    2 waypoints), so the trials of a batch share one compiled program."""
     p0 = np.asarray(start, float)
-    p1 = p0 + np.asarray(velocity, float) * duration
-    return Reference(np.array([t0, t0 + duration]), np.stack([p0, p1]),
-                     np.asarray(yaw, float), np.asarray(energy, float))
+    v = np.asarray(velocity, float)
+    speed = float(np.linalg.norm(v))
+    if not (np.isfinite(accel) and accel >= 0):
+        raise ValueError(f"velocity_command: accel must be finite and >= 0, got {accel!r}")
+    if accel == 0:
+        return Reference(np.array([t0, t0 + duration]), np.stack([p0, p0 + v * duration]),
+                         np.asarray(yaw, float), np.asarray(energy, float))
+    half = max(speed / accel, 1e-6) / 2
+    if 2 * half >= duration:
+        raise ValueError(f"velocity_command: the ramp ({2 * half:g} s) must end within "
+                         f"duration ({duration:g} s)")
+    times = np.array([t0, t0 + half, t0 + 2 * half, t0 + duration])
+    positions = np.stack([p0, p0 + v * half / 4, p0 + v * half,
+                          p0 + v * half + v * (duration - 2 * half)])
+    return Reference(times, positions, np.asarray(yaw, float), np.asarray(energy, float))
 
 
 def waypoints(times, positions, energy, yaw=0.0) -> Reference:

@@ -5,7 +5,7 @@ from unittest import mock
 
 import pytest
 
-from dash_jax import cli, montecarlo, mpc, scenarios, sim
+from dash_jax import DashParams, cli, montecarlo, mpc, scenarios, sim
 
 
 def _parsed(argv):
@@ -76,6 +76,18 @@ def test_parameter_files_set_the_model_and_the_plant(tmp_path):
     assert float(plant.spring_stiffness) == pytest.approx(0.5 * 1500.0)
     assert float(cli.model_params(_parsed(["hop"])).spring_stiffness) == float(
         DashParams.default().spring_stiffness)
+
+
+def test_accel_reaches_the_traverse_reference():
+    kwargs = cli.scenario_kwargs(_parsed(["traverse", "--accel", "0.4"]), "traverse")
+    assert kwargs["accel"] == 0.4
+    sc = scenarios.traverse(DashParams.default(), **kwargs)
+    assert sc.task.reference.times.shape == (4,)  # the ramp's knots (task.velocity_command)
+    assert float(sc.task.reference.times[2]) == pytest.approx(0.3 / 0.4)
+    default = scenarios.traverse(DashParams.default())
+    assert default.task.reference.times.shape == (
+        2 if scenarios.TRAVERSE_ACCEL == 0 else 4,)
+    assert "accel" not in cli.scenario_kwargs(_parsed(["hop", "--accel", "0.4"]), "hop")
 
 
 def test_traverse_layout_follows_the_speed():

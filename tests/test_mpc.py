@@ -56,6 +56,31 @@ def test_reference_path_interpolates_and_holds():
         task_lib.waypoints([0.0, 0.0], [[0, 0, 0], [1, 0, 0]], 1.0)
 
 
+@pytest.mark.parametrize("speed, accel", [(0.4, 0.5), (0.1, 0.4)])
+def test_velocity_command_ramp_follows_constant_acceleration_at_its_knots(speed, accel):
+    ref = task_lib.velocity_command([1.0, 0.0, 0.5], [0.0, speed, 0.0], 60.0, 2.0,
+                                    accel=accel)
+    t_r = speed / accel
+    assert ref.times.shape == (4,)
+    for t in (0.0, t_r / 2, t_r):  # x(t) = a t^2 / 2 at the ramp's knots
+        p, _ = task_lib.reference_position(ref, t)
+        np.testing.assert_allclose(p, [1.0, accel * t**2 / 2, 0.5], atol=1e-12)
+    for t in (t_r + 0.1, 30.0):  # then full speed, t_r / 2 behind the step's path
+        p, v = task_lib.reference_position(ref, t)
+        np.testing.assert_allclose(p, [1.0, speed * (t - t_r / 2), 0.5], atol=1e-12)
+        np.testing.assert_allclose(v, [0.0, speed, 0.0], atol=1e-12)
+    _, v = task_lib.reference_position(ref, t_r / 4)
+    np.testing.assert_allclose(v[1], speed / 4)
+    step = task_lib.velocity_command([1.0, 0.0, 0.5], [0.0, speed, 0.0], 60.0, 2.0)
+    assert step.times.shape == (2,)
+    np.testing.assert_allclose(task_lib.reference_position(step, 1.0)[0], [1.0, speed, 0.5])
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="accel"):
+            task_lib.velocity_command([0, 0, 0], [0.3, 0, 0], 60.0, 1.0, accel=bad)
+    with pytest.raises(ValueError, match="ramp"):
+        task_lib.velocity_command([0, 0, 0], [0.3, 0, 0], 0.5, 1.0, accel=0.3)
+
+
 def test_tuned_weights_change_only_their_knobs():
     base = task_lib.Weights.default()
     same = task_lib.Weights.tuned(**task_lib.WEIGHT_KNOBS)
