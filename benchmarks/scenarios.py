@@ -57,7 +57,9 @@ def main(argv=None):
                              "the file name gains _traverse_accel<A>")
     args = parser.parse_args(argv)
     extra = config_overrides(args.mpc)
-    accel = {} if args.traverse_accel is None else {"traverse_accel": args.traverse_accel}
+    # the traverse's reference ramp: --traverse-accel, else scenarios.traverse's default
+    accel = (scenarios.TRAVERSE_ACCEL if args.traverse_accel is None
+             else args.traverse_accel)
     knobs = weight_setting(args.knobs)
     params = DashParams.default().validate()
     controller = mpc.Controller(mpc.MPCConfig(**extra))
@@ -67,12 +69,11 @@ def main(argv=None):
     out = {"mpc_config": {"horizon": controller.config.horizon, "dt": controller.config.dt,
                           "iterations": controller.config.iterations},
            "mpc_overrides": extra, "weight_knobs": knobs,
-           "traverse_accel": (scenarios.TRAVERSE_ACCEL if args.traverse_accel is None
-                              else args.traverse_accel),
+           "traverse_accel": accel,
            "plant": args.plant, "plant_dt": config.plant_dt, "scenarios": {}}
     for name in args.only:
         duration = 0.3 if args.smoke else DURATIONS[name]
-        kwargs = {"accel": args.traverse_accel} if name == "traverse" and accel else {}
+        kwargs = {"accel": accel} if name == "traverse" else {}
         sc = scenarios.SCENARIOS[name](params, duration=duration, **kwargs)
         if knobs:
             sc = dataclasses.replace(sc, task=dataclasses.replace(
@@ -93,7 +94,7 @@ def main(argv=None):
         out["compare"] = {"duration_s": hop["duration_s"], "ratio": ratio,
                           "paper_ratio": PAPER_RATIO, "passed": ratio <= PAPER_RATIO}
     write(f"scenarios_{args.plant}" + overrides_suffix(extra) + overrides_suffix(knobs)
-          + overrides_suffix(accel), out, args)
+          + ("" if args.traverse_accel is None else f"_traverse_accel{accel}"), out, args)
 
 
 if __name__ == "__main__":

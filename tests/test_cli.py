@@ -60,8 +60,6 @@ def test_controller_and_loop_options_override():
 def test_parameter_files_set_the_model_and_the_plant(tmp_path):
     import dataclasses
 
-    from dash_jax import DashParams
-
     model = dataclasses.replace(DashParams.default(), spring_stiffness=1234.0)
     robot = dataclasses.replace(DashParams.default(), body_mass=3.5)
     model.save(str(tmp_path / "model.json"))
