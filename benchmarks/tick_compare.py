@@ -2,6 +2,7 @@
 
     python benchmarks/tick_compare.py --base edc4ccf                 # hop and traverse
     python benchmarks/tick_compare.py --base HEAD~1 --scenarios hop --rounds 8
+    python benchmarks/tick_compare.py --base HEAD~1 --tag _starts    # ..._starts_cpu.json
     python benchmarks/tick_compare.py --smoke                        # CI: HEAD against itself
 
 Timings on a shared machine drift by 20 to 40 % between runs, so a change to the tick
@@ -12,7 +13,7 @@ float64) are compiled side by side. Each version first runs its own model-follow
 loop from the scenario's start (each tick from the last plan's knot 1, `--ticks`
 ticks), which records the states and controller states it is replayed on; then the
 versions replay their ticks in alternating order for `--rounds` rounds, so a load
-change hits both alike. Writes benchmarks/results/tick_compare_<backend>.json: per
+change hits both alike. Writes benchmarks/results/tick_compare<tag>_<backend>.json: per
 scenario the median and p90 tick of each version, the ratio of the medians (this
 version over the base), and whether the two loops ended in the same state bit for bit
 (a change that only regroups arithmetic can still move the last bits, which a closed
@@ -113,6 +114,7 @@ def main(argv=None):
     parser.add_argument("--scenarios", nargs="+", default=["hop", "traverse"])
     parser.add_argument("--ticks", type=int, default=60)
     parser.add_argument("--rounds", type=int, default=6)
+    parser.add_argument("--tag", default="", help="suffix of the JSON name")
     args = parser.parse_args(argv)
     if args.smoke:
         args.scenarios, args.ticks, args.rounds = ["hop"], 3, 2
@@ -124,9 +126,9 @@ def main(argv=None):
         full = export_base(args.base, folder)
         sys.path.insert(0, folder)
         results = {sc: compare(sc, args.ticks, args.rounds) for sc in args.scenarios}
-    write("tick_compare", {"base": full, "this": head, "this_has_uncommitted_changes": dirty,
-                           "ticks": args.ticks, "rounds": args.rounds,
-                           "scenarios": results}, args)
+    write("tick_compare" + args.tag,
+          {"base": full, "this": head, "this_has_uncommitted_changes": dirty,
+           "ticks": args.ticks, "rounds": args.rounds, "scenarios": results}, args)
 
 
 if __name__ == "__main__":

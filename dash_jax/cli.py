@@ -346,7 +346,7 @@ def _add_sim_options(p, default_duration):
                    help="strip width [m] (traverse)")
     p.add_argument("--accel", type=float, default=None,
                    help="the reference speeds up from rest at this rate [m/s^2] "
-                        "(traverse; default scenarios.TRAVERSE_ACCEL, 0: a step)")
+                        "(traverse; default scenarios.TRAVERSE_ACCEL; 0: a step)")
     p.add_argument("--push", type=float, nargs=4, action="append",
                    metavar=("T", "DVX", "DVY", "DVZ"), help="velocity push at time T")
     p.add_argument("--seed", type=int, default=0)

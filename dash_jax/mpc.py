@@ -31,9 +31,9 @@ Choices the paper leaves open, made here:
   iterations per tick), it crashed 50 of 50 hop and 47 of 50 fly Monte Carlo trials
   that the single-shooting start passes or survives (`montecarlo_baseline.py`, LCP
   plant, seeds 0 to 49), and in the ideal loop it hopped less.
-- Several starts (`MPCConfig.cold_starts`): besides the warm start, a constant
-  hover-thrust guess is solved side by side (vmap) every tick and the cheaper feasible
-  plan is executed. The contact problem has local minima: a warm plan that lands keeps
+- Several starts (`MPCConfig.cold_starts`): besides the warm start, constant
+  hover-thrust and minimum-thrust guesses are solved side by side (vmap) every tick and
+  the cheaper feasible plan is executed. The contact problem has local minima: a warm plan that lands keeps
   landing while a plan that stays in flight and pitches back can cost a third as much;
   a fresh start can find the latter. This is the "several warm starts, cheaper plan kept"
   lever of the robustness issue, with the cost as the only judge (no mode logic).
@@ -153,7 +153,22 @@ class MPCConfig:
     the deploy configuration the robot's measured latency;
     cold_starts: thrusts, as multiples of the model's weight, of constant-thrust,
     zero-vane guesses solved side by side with the warm start (`Controller.solve`;
-    empty: the warm start alone). Default one hover-thrust start: the Monte Carlo
+    empty: the warm start alone). Default (1.0, 0.0), a hover-thrust and a
+    minimum-thrust start, with cold_start_clearance 0.08 (since session 31): one NVIDIA
+    H100 or H200, default distributions, same seeds, successes / crashes against the
+    hover start alone: traverse with the reference ramp (`scenarios.TRAVERSE_ACCEL`
+    0.4) seeds 0 to 999 789 / 31 against 784 / 40 (ramp alone) and 699 / 31 (neither;
+    p = 1e-8 on successes, crashes 23 / 23 seed by seed), keep-out violations 34
+    against 43 and 40; hop seeds 0 to 499 429 / 9 against 428 / 13; fly seeds 0 to 299
+    288 / 0 against 288 / 0, seed by seed the same
+    (`benchmarks/results/montecarlo_factors_lcp_s31{acc04csc_traverse1000,acc04_traverse1000,csc_hop500,csc_fly300}_gpu.json`
+    against `montecarlo_factors_lcp_s31def_{traverse,hop,fly}1000_gpu.json`, made by
+    `python benchmarks/montecarlo_factors.py --trials N --batch N --scenarios S --arms
+    all --save-reports --mpc "cold_starts=(1.0,0.0)" cold_start_clearance=0.08
+    [--traverse-accel 0.4]`; the csc hop and fly arms on an H200, the rest on an H100);
+    hop seeds 0 to 95 on this 2-core CPU 91 / 1 against 90 / 1
+    (`montecarlo_factors_lcp_s31csc_hop96_cpu.json`). The third start costs tick time
+    (`benchmarks/results/mpc_step_cpu.json`). History: one hover-thrust start: the Monte Carlo
     harness (24 seeds per scenario, default distributions, same seeds) counted
     successes / crashes hop 4 / 4, traverse 10 / 10, fly 12 / 0 against 2 / 5, 9 / 14,
     12 / 0 for the warm start alone (`benchmarks/results/montecarlo_lcp_cold1_margin50_cpu.json`
@@ -192,20 +207,20 @@ class MPCConfig:
     the hover start's flight on the traverse's approach and kept it);
     cold_start_clearance [m]: how much of the keep-out margin a cold start's plan must
     keep to replace the warm start's: its violation is measured against the true radius
-    plus this, the warm start's against the true radius (`Controller.best_start`). 0 by
-    default. Why it exists: a replay of a traverse trial with the minimum-thrust start
-    (seed 8, `cold_starts=(1.0, 0.0)`) took that start's plan 5 times where it entered
-    the margined radius by 0.084 to 0.100 m, within 0.02 m of the true one (2
-    iterations do not enforce the margin; 3 times the warm plan kept 0.064 m or more),
-    and the robot entered the keep-out 0.18 s after one such switch
+    plus this, the warm start's against the true radius (`Controller.best_start`). 0.08
+    by default (the whole keep-out margin; see cold_starts). Why it exists: a replay
+    of a traverse trial with the minimum-thrust start (seed 8, `cold_starts=(1.0,
+    0.0)`) took that start's plan 5 times where it entered the margined radius by
+    0.084 to 0.100 m, within 0.02 m of the true one (2 iterations do not enforce the
+    margin; 3 times the warm plan kept 0.064 m or more), and the robot entered the
+    keep-out 0.18 s after one such switch
     (`benchmarks/results/start_costs_traverse8_choose_cpu.json`, `python
     benchmarks/start_costs.py --scenario traverse --seed 8 --choose`). Traverse seeds 0
     to 47 on this 2-core CPU, successes / crashes / trials with a keep-out violation:
-    that start alone 23 / 0 / 12 against 33 / 0 / 2 for the default (seed by seed
-    p = 0.013), with a clearance of 0.08 (the whole margin) 32 / 0 / 1
+    that start alone 23 / 0 / 12 against 33 / 0 / 2 for the then default (the hover
+    start alone; seed by seed p = 0.013), with a clearance of 0.08 32 / 0 / 1
     (`benchmarks/results/montecarlo_factors_lcp_s28{cs10_00,csc}_traverse48_cpu.json`
-    against `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, variant 1). With the
-    default hover start alone it was not measured;
+    against `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, variant 1);
     thrust_gain_rate: the step of the online thrust gain estimate (`estimation`; 0: off,
     the model's thrust as identified), thrust_gain_limits (k_min, k_max) its range.
     Off by default: the estimate is right (a fly run with a 10 % heavier robot settles at
@@ -385,9 +400,9 @@ class MPCConfig:
     mu_init: float = 1e-4
     compensate_delay: bool = True
     actuation_latency: float = 0.0
-    cold_starts: tuple = (1.0,)
+    cold_starts: tuple = (1.0, 0.0)
     cold_start_margin: float = 150.0
-    cold_start_clearance: float = 0.0
+    cold_start_clearance: float = 0.08
     thrust_gain_rate: float = 0.0
     thrust_gain_limits: tuple = (0.8, 1.25)
     return_time: float = 0.0

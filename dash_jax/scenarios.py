@@ -30,7 +30,7 @@ CRUISE_HEIGHT = 1.5  # [m] base height of hover and flight
 DURATIONS = {"hop": 10.0, "hover": 8.0, "fly": 8.0, "traverse": 14.0}  # [s] defaults
 # the default traverse: command [m/s], strip centre [m] and length [m]
 TRAVERSE_DEFAULTS = {"speed": 0.3, "obstacle_x": 2.0, "strip_length": 0.3}
-TRAVERSE_ACCEL = 0.0  # [m/s^2] the traverse reference's speed-up from rest (`traverse`)
+TRAVERSE_ACCEL = 0.4  # [m/s^2] the traverse reference's speed-up from rest (`traverse`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,9 +124,12 @@ def traverse(params: DashParams, duration: float = DURATIONS["traverse"],
     35 / 3; seeds 0 to 47 36 / 2 against 32 / 0 (p = 0.45; both crashes robots with
     0.92 of their model's thrust-to-weight, pushed). But the ideal-loop traverse with it
     crossed and then flew to the end (9 hops before, 0 after; with the minimum-thrust
-    start 4 and 10, every check passed), and crashes went 3 against 1 over the 95
-    seeds. So it is not the default: a 1000-trial run decides, with and without that
-    start (the GPU call that was to run them timed out).
+    start 4 and 10, every check passed). At 1000 trials (seeds 0 to 999, one NVIDIA
+    H100) it was 784 / 40 against 699 / 31 for the step (p = 2e-7 on successes), and
+    with the minimum-thrust start 789 / 31 (crashes 23 / 23 seed by seed against the
+    step;
+    `benchmarks/results/montecarlo_factors_lcp_s31{acc04,acc04csc,def}_traverse1000_gpu.json`):
+    0.4 is the default, together with that start (`MPCConfig.cold_starts`).
     """
     z0 = float(dynamics.standing_height(params))
     energy = task_lib.hop_energy(params, HOP_APEX) + 0.5 * params.total_mass * speed**2
