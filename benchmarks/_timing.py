@@ -7,12 +7,32 @@ import os
 import platform
 import tempfile
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+CHECKOUT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def warn_if_not_checkout():
+    """Warn when `dash_jax` is imported from somewhere other than this checkout: a script
+    run as `python benchmarks/x.py` has benchmarks/ on its path, not the checkout, so a
+    non-editable install (an older copy) would silently be the library measured."""
+    import dash_jax
+
+    source = os.path.dirname(os.path.dirname(os.path.abspath(dash_jax.__file__)))
+    if source != CHECKOUT:
+        warnings.warn(f"dash_jax is imported from {source}, not from this checkout "
+                      f"({CHECKOUT}): results describe that copy; `pip install -e .` or "
+                      f"PYTHONPATH={CHECKOUT} measures this one", stacklevel=2)
+        return False
+    return True
+
+
+warn_if_not_checkout()
 
 
 def timeit(fn, *args, repeats=50, warmup=3):
