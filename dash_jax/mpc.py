@@ -33,9 +33,10 @@ Choices the paper leaves open, made here:
   plant, seeds 0 to 49), and in the ideal loop it hopped less.
 - Several starts (`MPCConfig.cold_starts`): besides the warm start, constant
   hover-thrust and minimum-thrust guesses are solved side by side (vmap) every tick and
-  the cheaper feasible plan is executed. The contact problem has local minima: a warm plan that lands keeps
-  landing while a plan that stays in flight and pitches back can cost a third as much;
-  a fresh start can find the latter. This is the "several warm starts, cheaper plan kept"
+  the cheaper feasible plan is executed. The contact problem has local minima: a warm
+  plan that lands keeps landing while a plan that stays in flight and pitches back can
+  cost a third as much, and a plan that hovers keeps hovering where landing and hopping
+  cost less; a fresh start can find the other. This is the "several warm starts, cheaper plan kept"
   lever of the robustness issue, with the cost as the only judge (no mode logic).
 - Delay compensation: the state a tick receives is `t - state_time` old, and the
   command it computes acts only `MPCConfig.actuation_latency` (an estimate) after the
@@ -167,8 +168,12 @@ class MPCConfig:
     all --save-reports --mpc "cold_starts=(1.0,0.0)" cold_start_clearance=0.08
     [--traverse-accel 0.4]`; the csc hop and fly arms on an H200, the rest on an H100);
     hop seeds 0 to 95 on this 2-core CPU 91 / 1 against 90 / 1
-    (`montecarlo_factors_lcp_s31csc_hop96_cpu.json`). The third start costs tick time
-    (`benchmarks/results/mpc_step_cpu.json`). History: one hover-thrust start: the Monte Carlo
+    (`montecarlo_factors_lcp_s31csc_hop96_cpu.json`). The third start makes the tick
+    1.44 times as long on hop and 1.42 on traverse (medians 15.8 against 11.0 ms and
+    18.0 against 12.7 ms, interleaved in one process on this 2-core CPU;
+    `benchmarks/results/tick_compare_starts_cpu.json`, `python
+    benchmarks/tick_compare.py --base 37f7656 --tag _starts`): the vmapped solve's
+    cost grows with its width. History: one hover-thrust start: the Monte Carlo
     harness (24 seeds per scenario, default distributions, same seeds) counted
     successes / crashes hop 4 / 4, traverse 10 / 10, fly 12 / 0 against 2 / 5, 9 / 14,
     12 / 0 for the warm start alone (`benchmarks/results/montecarlo_lcp_cold1_margin50_cpu.json`
