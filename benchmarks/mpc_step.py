@@ -65,16 +65,27 @@ class Programs:
                         jax.jit(jax.vmap(controller.step, in_axes=(None, 0, None, 0))))
 
 
-def closed_loop(programs, params, name, duration, compiled):
+def _signature(tree):
+    """Shapes and dtypes of a pytree's leaves: equal signatures share a compiled program."""
+    return tuple((jnp.shape(a), str(jnp.result_type(a))) for a in jax.tree.leaves(tree))
+
+
+def closed_loop(programs, params, name, duration, compiled: set):
+    """Run scenario `name` in the closed loop; `compiled` holds the task signatures the
+    tick was already compiled for (a scenario whose task differs in shape, e.g. the
+    traverse's ramp reference with more waypoints, compiles its own), updated here."""
     controller = programs.controller
     sc = scenarios.SCENARIOS[name](params, duration=duration)
+    signature = _signature(sc.task)
+    includes_compile = signature not in compiled
+    compiled.add(signature)
     start = time.perf_counter()
     res = sim.simulate(controller, sc.task, sc.plant, sc.x0, sc.duration,
                        tick_fn=programs.tick)
     wall = time.perf_counter() - start
     s = metrics.summarize(res)
     return sc, res, {"simulated_s": sc.duration, "wall_s": wall,
-                     "wall_includes_compile": not compiled,
+                     "wall_includes_compile": includes_compile,
                      "real_time_factor_after_compile": s["real_time_factor"],
                      "hops": s["hops"]}
 
@@ -214,9 +225,9 @@ def xla_ops(programs, params):
 def _run(programs, params, results, duration, sizes, skip_compile, dtypes):
     results["xla_ops_float64"] = xla_ops(programs, params)
     print("xla ops", results["xla_ops_float64"], flush=True)
-    loops = {}
-    for i, name in enumerate(("hop", "traverse")):
-        sc, res, info = closed_loop(programs, params, name, duration, compiled=i > 0)
+    loops, compiled = {}, set()
+    for name in ("hop", "traverse"):
+        sc, res, info = closed_loop(programs, params, name, duration, compiled)
         loops[name] = (sc, res)
         results[f"closed_loop_{name}"] = info
         for dtype in dtypes:
