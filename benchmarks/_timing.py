@@ -23,11 +23,11 @@ def warn_if_not_checkout():
     non-editable install (an older copy) would silently be the library measured."""
     import dash_jax
 
-    source = os.path.dirname(os.path.dirname(os.path.abspath(dash_jax.__file__)))
-    if source != CHECKOUT:
+    source = os.path.dirname(os.path.dirname(os.path.realpath(dash_jax.__file__)))
+    if source != os.path.realpath(CHECKOUT):
         warnings.warn(f"dash_jax is imported from {source}, not from this checkout "
                       f"({CHECKOUT}): results describe that copy; `pip install -e .` or "
-                      f"PYTHONPATH={CHECKOUT} measures this one", stacklevel=2)
+                      f"PYTHONPATH={CHECKOUT} measures this one", stacklevel=1)
         return False
     return True
 

@@ -20,7 +20,8 @@ Writes benchmarks/results/mpc_step_<backend>.json with
   the box QP) counted once per entry.
 
 Each of the three programs (the closed-loop tick, `Controller.step`, its vmap) is jitted
-once and shared by both scenarios and every batch size of one chunk. `--smoke`: 0.09 s
+once and shared by both scenarios (traverse's ramp reference compiles its own
+program) and every batch size of one chunk. `--smoke`: 0.09 s
 of closed loop (3 ticks), one batch of 2, no compile-time measurement.
 """
 

@@ -8,7 +8,9 @@ The trial (`montecarlo.draw`, default distributions) is replayed one tick at a t
 `sim.simulate`, the loop of `dash-jax montecarlo --replay` (its noise comes from the
 seed as there, so it need not repeat the batched run's trajectory), with the harness's
 controller (`montecarlo.harness_controller`), whose `MPCConfig.cold_starts` get the
---extra thrust-to-weight ratios appended (default 0.0: the minimum-thrust start). Every
+--extra thrust-to-weight ratios appended (default none: the default starts, warm,
+hover thrust and minimum thrust, are logged as they compete; before session 31 the
+default was 0.0, the minimum-thrust start, which is now one of the default starts). Every
 tick logs each start's solution cost and keep-out violation and the index kept
 (`mpc.Controller.best_start`). Without --choose the extra starts are solved and logged
 but never kept, so the loop is the default controller's (the extra solves change no
@@ -89,7 +91,7 @@ def main():
     parser = add_output_args(argparse.ArgumentParser(description=__doc__.split("\n")[0]))
     parser.add_argument("--scenario", default="hop", choices=sorted(scenarios.SCENARIOS))
     parser.add_argument("--seed", type=int, default=113)
-    parser.add_argument("--extra", type=float, nargs="*", default=[0.0],
+    parser.add_argument("--extra", type=float, nargs="*", default=[],
                         help="thrust-to-weight ratios of the starts added to cold_starts")
     parser.add_argument("--choose", action="store_true",
                         help="let the extra starts be kept (default: logged only)")

@@ -162,15 +162,17 @@ class MPCConfig:
     p = 1e-8 on successes, crashes 23 / 23 seed by seed), keep-out violations 34
     against 43 and 40; hop seeds 0 to 499 429 / 9 against 428 / 13; fly seeds 0 to 299
     288 / 0 against 288 / 0, seed by seed the same
-    (`benchmarks/results/montecarlo_factors_lcp_s31{acc04csc_traverse1000,acc04_traverse1000,csc_hop500,csc_fly300}_gpu.json`
-    against `montecarlo_factors_lcp_s31def_{traverse,hop,fly}1000_gpu.json`, made by
-    `python benchmarks/montecarlo_factors.py --trials N --batch N --scenarios S --arms
-    all --save-reports --mpc "cold_starts=(1.0,0.0)" cold_start_clearance=0.08
+    (`benchmarks/results/montecarlo_factors_lcp_s31{acc04csc_traverse1000,
+    acc04_traverse1000,csc_hop500,csc_fly300}_gpu.json` against
+    `montecarlo_factors_lcp_s31def_{traverse,hop,fly}1000_gpu.json`, made by `python
+    benchmarks/montecarlo_factors.py --trials N --batch N --scenarios S --arms all
+    --save-reports --mpc "cold_starts=(1.0,0.0)" cold_start_clearance=0.08
     [--traverse-accel 0.4]`; the csc hop and fly arms on an H200, the rest on an H100);
     hop seeds 0 to 95 on this 2-core CPU 91 / 1 against 90 / 1
     (`montecarlo_factors_lcp_s31csc_hop96_cpu.json`). The third start makes the tick
     1.44 times as long on hop and 1.42 on traverse (medians 15.8 against 11.0 ms and
-    18.0 against 12.7 ms, interleaved in one process on this 2-core CPU;
+    18.0 against 12.7 ms, interleaved in one process on this 2-core CPU; traverse's
+    ratio includes the ramp reference, which the base ran without;
     `benchmarks/results/tick_compare_starts_cpu.json`, `python
     benchmarks/tick_compare.py --base 37f7656 --tag _starts`): the vmapped solve's
     cost grows with its width. History: one hover-thrust start: the Monte Carlo

@@ -426,8 +426,10 @@ def _primitives(jaxpr):
 
 def test_one_compiled_controller_serves_every_scenario(params, controller):
     """No mode logic: the controller's program has no branch (`cond`/`switch`) at all,
-    and one compiled step serves hop, hover, fly and traverse, whose plans differ in
-    contact (hopping plans touchdowns, flight plans none)."""
+    and one compiled step per reference shape serves hop, hover, fly and traverse, whose
+    plans differ in contact (hopping plans touchdowns, flight plans none): hop, hover
+    and fly (2 waypoints) share one program, the traverse's ramp reference (4
+    waypoints, `scenarios.TRAVERSE_ACCEL` > 0) has its own."""
     from dash_jax import scenarios
 
     scs = {name: make(params) for name, make in scenarios.SCENARIOS.items()}
@@ -444,7 +446,8 @@ def test_one_compiled_controller_serves_every_scenario(params, controller):
         for i in range(3):
             _, cs, info = compiled(sc.task, x0, 0.03 * i, cs)
         contacts[name] = np.asarray(info.contact)
-    assert compiled._cache_size() == 1
+    shapes = {np.shape(sc.task.reference.times) for sc in scs.values()}
+    assert compiled._cache_size() == len(shapes) <= 2
     assert contacts["hop"].any() and contacts["traverse"].any()
     assert not contacts["fly"].any()
 
@@ -498,7 +501,8 @@ def test_best_start_keeps_the_cheapest_feasible_solution():
     """Among several starts' solutions: the cheapest within the violation tolerance of
     every keep-out radius, the warm start's (first) cost discounted by the margin;
     non-finite ones never; where none is feasible, the least violating finite one."""
-    controller = mpc.Controller(mpc.MPCConfig(cold_starts=(1.0, 0.5), cold_start_margin=0.0))
+    controller = mpc.Controller(mpc.MPCConfig(cold_starts=(1.0, 0.5), cold_start_margin=0.0,
+                                              cold_start_clearance=0.0))
     margin, tol = controller.config.keep_out_margin, controller.config.violation_tolerance
     ok, bad = ilqr.ILQRStatus.CONVERGED, ilqr.ILQRStatus.NONFINITE
 
@@ -515,7 +519,8 @@ def test_best_start_keeps_the_cheapest_feasible_solution():
     assert pick([5.0, 3.0, 1.0], [0.0, 0.0, tol + 0.01], [ok, ok, ok]) == 1
     assert pick([5.0, 3.0, 1.0], [0.0, 0.0, 0.5 * tol], [ok, ok, ok]) == 2
     assert pick([5.0, np.nan, 3.5], [0.0, 0.0, 0.0], [ok, bad, ok]) == 2
-    sticky = mpc.Controller(mpc.MPCConfig(cold_starts=(1.0, 0.5)))  # default margin
+    sticky = mpc.Controller(mpc.MPCConfig(cold_starts=(1.0, 0.5),  # default margin
+                                          cold_start_clearance=0.0))
     warm = 500.0 - sticky.config.cold_start_margin  # the warm start's score
     assert pick([500.0, warm + 0.01, 900.0], [0.0] * 3, [ok] * 3, controller=sticky) == 0
     assert pick([500.0, warm - 0.01, 900.0], [0.0] * 3, [ok] * 3, controller=sticky) == 1
