@@ -5,10 +5,10 @@
     python benchmarks/montecarlo_factors.py --scenarios hop --arms push \
         --knobs default tvel=50 tvel=50,att=200                       # weight settings
     python benchmarks/montecarlo_factors.py --scenarios hop --arms all \
-        --mpc "cold_starts=(1.0,0.0)" --knobs default cap=3000       # another controller
+        --mpc "cold_starts=(1.0,)" --knobs default cap=3000          # another controller
     python benchmarks/montecarlo_factors.py --scenarios hop --sim attitude_filter=0.2
     python benchmarks/montecarlo_factors.py --scenarios hop --seeds 5 17 142  # these seeds
-    python benchmarks/montecarlo_factors.py --scenarios traverse --traverse-accel 0.4
+    python benchmarks/montecarlo_factors.py --scenarios traverse --traverse-accel 0  # step
     python benchmarks/montecarlo_factors.py --smoke                   # 2 short trials
 
 For each scenario, runs `montecarlo.run` once per arm of `montecarlo.factor_arms()`:

@@ -5,7 +5,7 @@
     python benchmarks/scenarios.py --smoke         # 0.3 s of each, JSON to a temp folder
     python benchmarks/scenarios.py --mpc thrust_floor=6.0  # MPCConfig() but that field
     python benchmarks/scenarios.py --only traverse --knobs cap=3000  # other cost weights
-    python benchmarks/scenarios.py --only traverse --traverse-accel 0.4  # reference ramp
+    python benchmarks/scenarios.py --only traverse --traverse-accel 0  # the step reference
 
 Writes benchmarks/results/scenarios_<plant>[_<field><value>...][_<knob><value>...]_<backend>.json
 (--knobs: every scenario's weights `task.Weights.tuned` with those knobs): for each
