@@ -20,8 +20,7 @@ Writes benchmarks/results/mpc_step_<backend>.json with
   the box QP) counted once per entry.
 
 Each of the three programs (the closed-loop tick, `Controller.step`, its vmap) is jitted
-once and shared by both scenarios (traverse's ramp reference compiles its own
-program) and every batch size of one chunk. `--smoke`: 0.09 s
+once and shared by both scenarios and every batch size of one chunk. `--smoke`: 0.09 s
 of closed loop (3 ticks), one batch of 2, no compile-time measurement.
 """
 
@@ -73,8 +72,9 @@ def _signature(tree):
 
 def closed_loop(programs, params, name, duration, compiled: set):
     """Run scenario `name` in the closed loop; `compiled` holds the task signatures the
-    tick was already compiled for (a scenario whose task differs in shape, e.g. the
-    traverse's ramp reference with more waypoints, compiles its own), updated here."""
+    tick was already compiled for (a scenario whose task differs in shape compiles its
+    own; in session 31 the traverse's ramp reference briefly had more waypoints than
+    the others'), updated here."""
     controller = programs.controller
     sc = scenarios.SCENARIOS[name](params, duration=duration)
     signature = _signature(sc.task)

@@ -12,8 +12,7 @@ Writes benchmarks/results/scenarios_<plant>[_<field><value>...][_<knob><value>..
 scenario its summary (`metrics.summarize`, plus `metrics.passage` for traverse) and its
 acceptance checks (`scenarios.check`), and the compare figure, hop over hover injected
 effort over the same 10 s (the paper's 26.78 %). One controller (`MPCConfig()`, with
---mpc's fields) and one jitted closed-loop tick serve every scenario, as in the CLI
-(traverse's ramp reference compiles its own program);
+--mpc's fields) and one compiled closed-loop tick serve every scenario, as in the CLI;
 float64, plant steps of 5 ms (MuJoCo and MJX integrate them at 1 ms), attitude loop on,
 ideal loop otherwise.
 """

@@ -293,7 +293,13 @@ class Reference:
     energy: jnp.ndarray
 
 
-def position_hold(position, energy, yaw=0.0, waypoints: int = 2) -> Reference:
+# Waypoints of every built-in reference (`position_hold`, `velocity_command`): one shape,
+# so one compiled controller serves every scenario. 4: the ramped velocity command's knots.
+REFERENCE_WAYPOINTS = 4
+
+
+def position_hold(position, energy, yaw=0.0,
+                  waypoints: int = REFERENCE_WAYPOINTS) -> Reference:
     """Hold `position` (3,) [m]; `waypoints` fixes the static path length W."""
     p = np.asarray(position, float)
     return Reference(np.arange(waypoints, dtype=float) * 1e3, np.tile(p, (waypoints, 1)),
@@ -308,15 +314,21 @@ def velocity_command(start, velocity, duration, energy, yaw=0.0, t0=0.0,
     it speeds up from rest at about that rate, over t_r = |velocity| / accel, in two
     segments at 1/4 and 3/4 of the speed, each t_r / 2 long (the path of a constant
     acceleration through its three knots), and then moves at `velocity`, t_r / 2 behind
-    the step's path. Either way the reference has one shape per accel > 0 or = 0 (4 or
-    2 waypoints), so the trials of a batch share one compiled program."""
+    the step's path. Either way the reference has `REFERENCE_WAYPOINTS` (4) waypoints,
+    as `position_hold`'s, so every scenario and every trial of a batch share one
+    compiled program: the step's path is padded after its end with two knots that hold
+    its last position (1000 and 2000 s later), which leaves the path and its velocity
+    bit for bit as they were up to t0 + duration (the first segment's endpoints are the
+    same); after it the reference velocity is 0, the path held."""
     p0 = np.asarray(start, float)
     v = np.asarray(velocity, float)
     speed = float(np.linalg.norm(v))
     if not (np.isfinite(accel) and accel >= 0):
         raise ValueError(f"velocity_command: accel must be finite and >= 0, got {accel!r}")
     if accel == 0:
-        return Reference(np.array([t0, t0 + duration]), np.stack([p0, p0 + v * duration]),
+        end = p0 + v * duration
+        return Reference(np.array([t0, t0 + duration, t0 + duration + 1e3,
+                                   t0 + duration + 2e3]), np.stack([p0, end, end, end]),
                          np.asarray(yaw, float), np.asarray(energy, float))
     half = max(speed / accel, 1e-6) / 2
     if 2 * half >= duration:
@@ -512,7 +524,8 @@ def model_finite(task: Task):
     return _all_finite((task.weights, task.terrain, task.params))
 
 
-__all__ = ["Weights", "terminal_factors", "Reference", "position_hold", "velocity_command",
+__all__ = ["Weights", "terminal_factors", "Reference", "REFERENCE_WAYPOINTS", "position_hold",
+           "velocity_command",
            "waypoints", "reference_position", "reference_states", "rest_energy",
            "hop_energy", "Obstacles", "obstacles", "KEEP_OUT_FRAMES", "keep_out", "Task",
            "reference_finite", "obstacles_finite", "model_finite"]

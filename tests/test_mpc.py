@@ -72,8 +72,13 @@ def test_velocity_command_ramp_follows_constant_acceleration_at_its_knots(speed,
     _, v = task_lib.reference_position(ref, t_r / 4)
     np.testing.assert_allclose(v[1], speed / 4)
     step = task_lib.velocity_command([1.0, 0.0, 0.5], [0.0, speed, 0.0], 60.0, 2.0)
-    assert step.times.shape == (2,)
+    assert step.times.shape == (task_lib.REFERENCE_WAYPOINTS,)  # the ramp's shape
     np.testing.assert_allclose(task_lib.reference_position(step, 1.0)[0], [1.0, speed, 0.5])
+    # padded after its end: held there, as a two-knot path clamps
+    for t in (60.0, 61.0, 3000.0):
+        p, v = task_lib.reference_position(step, t)
+        np.testing.assert_allclose(p, [1.0, 60.0 * speed, 0.5])
+        np.testing.assert_allclose(v, 0.0)
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="accel"):
             task_lib.velocity_command([0, 0, 0], [0.3, 0, 0], 60.0, 1.0, accel=bad)
@@ -426,10 +431,8 @@ def _primitives(jaxpr):
 
 def test_one_compiled_controller_serves_every_scenario(params, controller):
     """No mode logic: the controller's program has no branch (`cond`/`switch`) at all,
-    and one compiled step per reference shape serves hop, hover, fly and traverse, whose
-    plans differ in contact (hopping plans touchdowns, flight plans none): hop, hover
-    and fly (2 waypoints) share one program, the traverse's ramp reference (4
-    waypoints, `scenarios.TRAVERSE_ACCEL` > 0) has its own."""
+    and one compiled step serves hop, hover, fly and traverse, whose plans differ in
+    contact (hopping plans touchdowns, flight plans none)."""
     from dash_jax import scenarios
 
     scs = {name: make(params) for name, make in scenarios.SCENARIOS.items()}
@@ -446,8 +449,7 @@ def test_one_compiled_controller_serves_every_scenario(params, controller):
         for i in range(3):
             _, cs, info = compiled(sc.task, x0, 0.03 * i, cs)
         contacts[name] = np.asarray(info.contact)
-    shapes = {np.shape(sc.task.reference.times) for sc in scs.values()}
-    assert compiled._cache_size() == len(shapes) <= 2
+    assert compiled._cache_size() == 1
     assert contacts["hop"].any() and contacts["traverse"].any()
     assert not contacts["fly"].any()
 

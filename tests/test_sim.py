@@ -1,7 +1,7 @@
 """Closed-loop scenarios, shortened: behaviour (hops, tilt, tracking, effort), never time.
 
-One controller and one jitted tick serve every scenario; hop, hover and fly share one
-compile, the traverse's ramp reference (more waypoints) has its own.
+One controller and one compiled tick serve every scenario (same shapes), so the suite
+compiles the closed loop once.
 """
 
 import dataclasses
