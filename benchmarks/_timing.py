@@ -28,8 +28,6 @@ def warn_if_not_checkout():
         warnings.warn(f"dash_jax is imported from {source}, not from this checkout "
                       f"({CHECKOUT}): results describe that copy; `pip install -e .` or "
                       f"PYTHONPATH={CHECKOUT} measures this one", stacklevel=1)
-        return False
-    return True
 
 
 warn_if_not_checkout()

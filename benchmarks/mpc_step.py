@@ -73,8 +73,7 @@ def _signature(tree):
 def closed_loop(programs, params, name, duration, compiled: set):
     """Run scenario `name` in the closed loop; `compiled` holds the task signatures the
     tick was already compiled for (a scenario whose task differs in shape compiles its
-    own; in session 31 the traverse's ramp reference briefly had more waypoints than
-    the others'), updated here."""
+    own), updated here."""
     controller = programs.controller
     sc = scenarios.SCENARIOS[name](params, duration=duration)
     signature = _signature(sc.task)
