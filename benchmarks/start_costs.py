@@ -11,10 +11,12 @@ controller (`montecarlo.harness_controller`), whose `MPCConfig.cold_starts` get 
 --extra thrust-to-weight ratios appended (default none: the default starts, warm,
 hover thrust and minimum thrust, are logged as they compete; before session 31 the
 default was 0.0, the minimum-thrust start, which is now one of the default starts). Every
-tick logs each start's solution cost and keep-out violation and the index kept
-(`mpc.Controller.best_start`). Without --choose the extra starts are solved and logged
-but never kept, so the loop is the default controller's (the extra solves change no
-decision); with --choose they compete like the others.
+tick solves every start (`MPCConfig.cold_starts_per_tick` 0, where the default solves
+one cold start per tick in turn) and logs each start's solution cost and keep-out
+violation and the index kept (`mpc.Controller.best_start`). Without --choose the extra
+starts are solved and logged but never kept, so the loop is that of the default starts
+all solved on every tick (the extra solves change no decision); with --choose they
+compete like the others.
 
 Writes benchmarks/results/start_costs_<scenario><seed>[_choose]<tag>_<backend>.json:
 the trial's factors and checks, the starts, per tick t [s], cost (one per start),
@@ -105,7 +107,9 @@ def main():
     trial = montecarlo.draw(args.seed, args.scenario, duration, dist)
     sc, pl, cond, x0 = montecarlo.build(trial, args.scenario, duration, DashParams.default())
     base = montecarlo.harness_controller(dist, **config_overrides(args.mpc)).config
-    config = dataclasses.replace(base, cold_starts=base.cold_starts + tuple(args.extra))
+    # every start on every tick (not in turn), so each column of the record is one start
+    config = dataclasses.replace(base, cold_starts=base.cold_starts + tuple(args.extra),
+                                 cold_starts_per_tick=0)
     controller = LoggingController(config, 1 + len(base.cold_starts), args.choose)
     loop = montecarlo.loop_config()
     result = sim.simulate(controller, sc.task, pl, x0, duration, loop, seed=args.seed,

@@ -3,6 +3,7 @@
     python benchmarks/tick_compare.py --base edc4ccf                 # hop and traverse
     python benchmarks/tick_compare.py --base HEAD~1 --scenarios hop --rounds 8
     python benchmarks/tick_compare.py --base HEAD~1 --tag _starts    # ..._starts_cpu.json
+    python benchmarks/tick_compare.py --mpc cold_starts_per_tick=1    # a setting against HEAD
     python benchmarks/tick_compare.py --smoke                        # CI: HEAD against itself
 
 Timings on a shared machine drift by 20 to 40 % between runs, so a change to the tick
@@ -18,6 +19,8 @@ scenario the median and p90 tick of each version, the ratio of the medians (this
 version over the base), and whether the two loops ended in the same state bit for bit
 (a change that only regroups arithmetic can still move the last bits, which a closed
 loop then amplifies: such a change is judged by the Monte Carlo harness, not here).
+--mpc FIELD=VALUE items replace `MPCConfig` fields of this version's controller only, so
+a setting is timed against the default (with --base HEAD, the default of this code).
 """
 
 import argparse
@@ -38,6 +41,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, write  # noqa: E402
+from montecarlo_baseline import config_overrides  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BASE_PACKAGE = "dash_jax_base"
@@ -64,14 +68,15 @@ def export_base(rev: str, folder: str) -> str:
     return full
 
 
-def model_loop(package: str, scenario: str, ticks: int):
+def model_loop(package: str, scenario: str, ticks: int, overrides=None):
     """(jitted step, task, [(x, controller state, t)] of each tick, final state): the
-    version's controller following its own plan (x = the last plan's knot 1)."""
+    version's controller (`MPCConfig` with `overrides`) following its own plan (x = the
+    last plan's knot 1)."""
     root = importlib.import_module(package)
     mpc = importlib.import_module(f"{package}.mpc")
     scenarios = importlib.import_module(f"{package}.scenarios")
     sc = getattr(scenarios, scenario)(root.DashParams.default())
-    ctrl = mpc.Controller(mpc.MPCConfig())
+    ctrl = mpc.Controller(mpc.MPCConfig(**(overrides or {})))
     step = jax.jit(ctrl.step)
     x = jnp.asarray(sc.x0)
     cs = ctrl.init(sc.task, x)
@@ -84,9 +89,10 @@ def model_loop(package: str, scenario: str, ticks: int):
     return step, sc.task, replay, np.asarray(x)
 
 
-def compare(scenario: str, ticks: int, rounds: int):
-    versions = {tag: model_loop(pkg, scenario, ticks)
-                for tag, pkg in (("base", BASE_PACKAGE), ("this", "dash_jax"))}
+def compare(scenario: str, ticks: int, rounds: int, overrides=None):
+    versions = {tag: model_loop(pkg, scenario, ticks, over)
+                for tag, pkg, over in (("base", BASE_PACKAGE, None),
+                                       ("this", "dash_jax", overrides))}
     times = {"base": [], "this": []}
     for r in range(rounds):
         for tag in (("base", "this") if r % 2 == 0 else ("this", "base")):
@@ -115,7 +121,10 @@ def main(argv=None):
     parser.add_argument("--ticks", type=int, default=60)
     parser.add_argument("--rounds", type=int, default=6)
     parser.add_argument("--tag", default="", help="suffix of the JSON name")
+    parser.add_argument("--mpc", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="MPCConfig overrides of this version's controller")
     args = parser.parse_args(argv)
+    overrides = config_overrides(args.mpc)
     if args.smoke:
         args.scenarios, args.ticks, args.rounds = ["hop"], 3, 2
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, check=True,
@@ -125,9 +134,11 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="dash_tick_base_") as folder:
         full = export_base(args.base, folder)
         sys.path.insert(0, folder)
-        results = {sc: compare(sc, args.ticks, args.rounds) for sc in args.scenarios}
+        results = {sc: compare(sc, args.ticks, args.rounds, overrides)
+                   for sc in args.scenarios}
     write("tick_compare" + args.tag,
           {"base": full, "this": head, "this_has_uncommitted_changes": dirty,
+           "this_mpc_options": overrides,
            "ticks": args.ticks, "rounds": args.rounds, "scenarios": results}, args)
 
 

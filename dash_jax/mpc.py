@@ -228,6 +228,35 @@ class MPCConfig:
     start alone; seed by seed p = 0.013), with a clearance of 0.08 32 / 0 / 1
     (`benchmarks/results/montecarlo_factors_lcp_s28{cs10_00,csc}_traverse48_cpu.json`
     against `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, variant 1);
+    cold_starts_per_tick: how many of the cold starts each tick solves beside the warm
+    start, in turn (`Controller.start_thrusts`; 0: all of them every tick). The vmapped
+    solve costs about in proportion to its width on a CPU, so 1 of the 2 default starts
+    (width 2, not 3) makes the tick 0.76 times as long on hop and 0.68 on traverse
+    (medians interleaved in one process on this 2-core CPU, 60 model-following ticks x 6
+    rounds; `benchmarks/results/tick_compare_rotation_cpu.json`, `python
+    benchmarks/tick_compare.py --mpc cold_starts_per_tick=1 --tag _rotation`), while each
+    start still comes every other tick. 1 by default since session 32, judged by the
+    Monte Carlo harness, default distributions, same seeds, successes / crashes with it
+    against every start every tick: hop seeds 0 to 999 867 / 19 against 864 / 19 (47
+    trials succeed with it alone, 44 without it alone, p = 0.83; both on one NVIDIA
+    H200), traverse seeds 0 to 699 547 / 27 against 552 / 21 (63 / 68, p = 0.73;
+    crashes 20 / 14 seed by seed, p = 0.39; keep-out violations 18 against 24; it on an
+    H200, the baseline on an H100)
+    (`benchmarks/results/montecarlo_factors_lcp_s32rot_{hop1000,traverse700}_gpu.json`
+    against `montecarlo_factors_lcp_s31csc_hop500_gpu.json`,
+    `montecarlo_factors_lcp_s32def5xx_hop500_gpu.json` (seeds 500 to 999) and
+    `montecarlo_factors_lcp_s31acc04csc_traverse1000_gpu.json`, made by `python
+    benchmarks/montecarlo_factors.py --trials N --batch N --scenarios S --arms all
+    --save-reports --mpc cold_starts_per_tick=1`); on this 2-core CPU hop seeds 0 to 95
+    87 / 1 against 91 / 1 (p = 0.22), traverse seeds 0 to 47 34 / 1 against 36 / 2
+    (`montecarlo_factors_lcp_s32{rot,def}_traverse48_cpu.json`,
+    `montecarlo_factors_lcp_s32rot_hop96_cpu.json` against
+    `montecarlo_factors_lcp_s31csc_hop96_cpu.json`). No difference either way that these
+    samples can tell; every ideal-loop scenario passes its checks with it
+    (`benchmarks/results/scenarios_lcp_cold_starts_per_tick1_cpu.json`, traverse 8 hops
+    before the strip, 10 after, 0.745 s over it; hop effort 15.1 % of hovering). A
+    throwaway patch of the same idea with the controller of session 19 (24 seeds per
+    scenario, `montecarlo_lcp_cold_start_turns_cpu.json`) was not kept then;
     thrust_gain_rate: the step of the online thrust gain estimate (`estimation`; 0: off,
     the model's thrust as identified), thrust_gain_limits (k_min, k_max) its range.
     Off by default: the estimate is right (a fly run with a 10 % heavier robot settles at
@@ -410,6 +439,7 @@ class MPCConfig:
     cold_starts: tuple = (1.0, 0.0)
     cold_start_margin: float = 150.0
     cold_start_clearance: float = 0.08
+    cold_starts_per_tick: int = 1
     thrust_gain_rate: float = 0.0
     thrust_gain_limits: tuple = (0.8, 1.25)
     return_time: float = 0.0
@@ -455,6 +485,10 @@ class MPCConfig:
             isinstance(f, (int, float)) and np.isfinite(f) and f >= 0
             for f in self.cold_starts), "cold_starts",
              "a tuple of finite thrust-to-weight ratios >= 0")
+        need(isinstance(self.cold_starts_per_tick, int)
+             and 0 <= self.cold_starts_per_tick <= len(self.cold_starts),
+             "cold_starts_per_tick", f"an int from 0 to len(cold_starts) = "
+             f"{len(self.cold_starts)}")
         # the line search's own rules live in ILQRConfig, which names the field
         self.ilqr_config()
 
@@ -790,11 +824,25 @@ class Controller:
             task.reference, energy=e_ref))
         return _sanitized(ProblemData(task, X_ref)), limited
 
-    def solve(self, x, data: ProblemData, cs: ControllerState) -> ilqr.ILQRSolution:
+    def start_thrusts(self, t, dtype=float):
+        """The thrust-to-weight ratios of the cold starts solved on the tick at t [s]:
+        every one of `cold_starts`, or, with `cold_starts_per_tick` k > 0, k of them in
+        turn: on tick i = round(t / dt) those from index i k (mod their number) on. On
+        the robot t is the tick's clock time, so an irregular tick may repeat a start or
+        skip one; each is still solved about every len / k ticks."""
+        factors = jnp.asarray(self.config.cold_starts, dtype)
+        n, k = len(self.config.cold_starts), self.config.cold_starts_per_tick
+        if k == 0 or k == n:
+            return factors
+        tick = jnp.floor(jnp.asarray(t, dtype) / self.config.dt + 0.5).astype(jnp.int32)
+        return factors[(tick * k + jnp.arange(k)) % n]
+
+    def solve(self, x, data: ProblemData, cs: ControllerState,
+              t=0.0) -> ilqr.ILQRSolution:
         """Stage 4: box-constrained FDDP from x, warm-started with the previous controls
-        and multipliers shifted by one knot, and, side by side (vmap), from each of
-        `cold_starts` (constant thrust, zero vanes). The cheapest solution is kept
-        (`best_start`).
+        and multipliers shifted by one knot, and, side by side (vmap), from each of the
+        tick's cold starts (`start_thrusts` at t [s]: constant thrust, zero vanes). The
+        cheapest solution is kept (`best_start`).
 
         Why several starts: the problem is not convex (contact), and the warm start
         stays in its local minimum. States of a traverse trial whose speed ran away
@@ -813,11 +861,11 @@ class Controller:
                                   multipliers=multipliers)
         params = data.task.params
         weight = params.total_mass * params.gravity / data.thrust_gain
-        cold = [self.constant_thrust_controls(params, f * weight, x.dtype)
-                for f in self.config.cold_starts]
+        cold = jax.vmap(lambda f: self.constant_thrust_controls(params, f * weight, x.dtype))(
+            self.start_thrusts(t, x.dtype))
         sols = jax.vmap(lambda U0: ilqr.solve_box(
             self.problem, x, U0, lower, upper, data, config,
-            multipliers=multipliers))(jnp.stack([U_warm] + cold))
+            multipliers=multipliers))(jnp.concatenate([U_warm[None], cold]))
         best = self.best_start(sols)
         return jax.tree.map(lambda a: a[best], sols)
 
@@ -922,7 +970,7 @@ class Controller:
         x_plan = self.filter(task, check, x_plan, t, cs)
         data, limited = self.govern_reference(task, x_plan, t_plan)
         data = data._replace(thrust_gain=gain)
-        sol = self.solve(x_plan, data, cs)
+        sol = self.solve(x_plan, data, cs, t)
         plan = self.choose_plan(sol, check.usable, task.params, cs, gain)
         violation = jnp.maximum(sol.max_violation - self.config.keep_out_margin, 0.0)
         status = self.status(check, plan, violation, limited)

@@ -212,7 +212,8 @@ def test_validation_errors(params, controller):
     ("mu_init", 0.0), ("actuation_latency", -0.001), ("actuation_latency", 0.05),
     ("cold_starts", (-1.0,)), ("cold_starts", [1.0]), ("cold_starts", (float("nan"),)),
     ("cold_start_margin", -0.1), ("cold_start_margin", float("inf")),
-    ("cold_start_clearance", -0.01),
+    ("cold_start_clearance", -0.01), ("cold_starts_per_tick", 3),
+    ("cold_starts_per_tick", -1), ("cold_starts_per_tick", 1.0),
     ("thrust_gain_rate", -0.1), ("thrust_gain_rate", 1.5), ("thrust_gain_limits", (1.1, 1.2)),
     ("thrust_gain_limits", (0.9,)), ("thrust_gain_limits", (0.0, 1.2)),
     ("return_time", -1.0), ("return_speed", float("nan")), ("vane_margin", 0.0),
@@ -599,24 +600,32 @@ def test_thrust_floor_bounds_the_plans_thrust(params):
     assert int(info_f.status) == ControlStatus.OK
 
 
-def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
-    """With `cold_starts`, the tick's solution is the cheapest of the warm start's
-    (its cost discounted by the margin) and each cold start's solution, each equal to
-    its own solve (short horizon)."""
+def _far_warm_start(params):
+    """(config (horizon 6), task, x, controller state, jitted solve(controller, x, cs,
+    t=0)): a tilted, moving robot whose warm plan is far from hover (idle thrust, vanes
+    at their stops), so that the starts find different plans."""
     config = mpc.MPCConfig(horizon=6)
     task = _hover_task(params)
     x = state.make_state((0.0, 0.0, 1.2), quat.from_axis_angle(jnp.array([0.0, 1, 0]), 0.1),
                          0.0, (0.4, 0.0, -0.5), (0.0, 0.5, 0.0), 0.0)
-    single = mpc.Controller(dataclasses.replace(config, cold_starts=()))
-    multi = mpc.Controller(dataclasses.replace(config, cold_starts=(1.0, 0.3),
-                                               cold_start_margin=0.0))
-    cs = single.init(task, x)
-    # a warm plan far from hover: idle thrust, vanes at their stops
+    cs = mpc.Controller(config).init(task, x)
     vmax = float(params.vane_angle_max)
     cs = cs._replace(U=jnp.tile(jnp.array([float(params.thrust_min), vmax, vmax, -vmax, vmax]),
                                 (config.horizon, 1)))
-    data = single.problem_data(task, 0.0)
-    solve = jax.jit(lambda c, x, cs: c.solve(x, data, cs), static_argnums=0)
+    data = mpc.Controller(config).problem_data(task, 0.0)
+    solve = jax.jit(lambda c, x, cs, t=0.0: c.solve(x, data, cs, t), static_argnums=0)
+    return config, task, x, cs, solve
+
+
+def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
+    """With `cold_starts`, the tick's solution is the cheapest of the warm start's
+    (its cost discounted by the margin) and each cold start's solution, each equal to
+    its own solve (short horizon); with `cold_starts_per_tick`, of the warm start's and
+    the cold starts of that tick."""
+    config, task, x, cs, solve = _far_warm_start(params)
+    single = mpc.Controller(dataclasses.replace(config, cold_starts=()))
+    multi = mpc.Controller(dataclasses.replace(config, cold_starts=(1.0, 0.3),
+                                               cold_start_margin=0.0, cold_starts_per_tick=0))
     warm = solve(single, x, cs)
     best = solve(multi, x, cs)
     weight = params.total_mass * params.gravity
@@ -628,3 +637,12 @@ def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
     assert float(best.cost) == pytest.approx(costs[int(np.argmin(discounted))], rel=1e-6)
     assert float(best.cost) < float(warm.cost), costs  # a cold start won here
     assert len(set(np.round(costs, 6))) == 3  # the starts found different plans
+    # cold_starts_per_tick 1: tick i = round(t / dt) solves the warm start and cold
+    # start i mod 2 alone, so its cost is the cheaper of those two
+    turns = mpc.Controller(dataclasses.replace(multi.config, cold_starts_per_tick=1))
+    assert [float(turns.start_thrusts(k * config.dt)[0]) for k in range(5)] == [
+        1.0, 0.3, 1.0, 0.3, 1.0]
+    np.testing.assert_array_equal(multi.start_thrusts(0.09), [1.0, 0.3])
+    for k in range(2):
+        assert float(solve(turns, x, cs, k * config.dt).cost) == pytest.approx(
+            min(costs[0], costs[1 + k]), rel=1e-9)
