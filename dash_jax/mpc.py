@@ -834,8 +834,10 @@ class Controller:
         n, k = len(self.config.cold_starts), self.config.cold_starts_per_tick
         if k == 0 or k == n:
             return factors
-        tick = jnp.floor(jnp.asarray(t, dtype) / self.config.dt + 0.5).astype(jnp.int32)
-        return factors[(tick * k + jnp.arange(k)) % n]
+        # the tick's index mod n in floating point: no integer overflow at any clock time
+        tick = jnp.floor(jnp.asarray(t, dtype) / self.config.dt + 0.5)
+        first = jnp.mod(tick * k, n).astype(jnp.int32)
+        return factors[(first + jnp.arange(k)) % n]
 
     def solve(self, x, data: ProblemData, cs: ControllerState,
               t=0.0) -> ilqr.ILQRSolution:

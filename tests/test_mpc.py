@@ -643,6 +643,7 @@ def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
     assert [float(turns.start_thrusts(k * config.dt)[0]) for k in range(5)] == [
         1.0, 0.3, 1.0, 0.3, 1.0]
     np.testing.assert_array_equal(multi.start_thrusts(0.09), [1.0, 0.3])
+    assert float(turns.start_thrusts(2.0**40 * config.dt)[0]) == 1.0  # no int overflow
     for k in range(2):
         assert float(solve(turns, x, cs, k * config.dt).cost) == pytest.approx(
             min(costs[0], costs[1 + k]), rel=1e-9)
