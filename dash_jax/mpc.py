@@ -229,7 +229,8 @@ class MPCConfig:
     (`benchmarks/results/montecarlo_factors_lcp_s28{cs10_00,csc}_traverse48_cpu.json`
     against `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, variant 1);
     cold_starts_per_tick: how many of the cold starts each tick solves beside the warm
-    start, in turn (`Controller.start_thrusts`; 0: all of them every tick). The vmapped
+    start, in turn (`Controller.start_thrusts`; 0, or at least their number: all of them
+    every tick, so the default serves `cold_starts=()` and a single start alike). The vmapped
     solve costs about in proportion to its width on a CPU, so 1 of the 2 default starts
     (width 2, not 3) makes the tick 0.76 times as long on hop and 0.68 on traverse
     (medians interleaved in one process on this 2-core CPU, 60 model-following ticks x 6
@@ -486,9 +487,8 @@ class MPCConfig:
             for f in self.cold_starts), "cold_starts",
              "a tuple of finite thrust-to-weight ratios >= 0")
         need(isinstance(self.cold_starts_per_tick, int)
-             and 0 <= self.cold_starts_per_tick <= len(self.cold_starts),
-             "cold_starts_per_tick", f"an int from 0 to len(cold_starts) = "
-             f"{len(self.cold_starts)}")
+             and not isinstance(self.cold_starts_per_tick, bool)
+             and self.cold_starts_per_tick >= 0, "cold_starts_per_tick", "an int >= 0")
         # the line search's own rules live in ILQRConfig, which names the field
         self.ilqr_config()
 
@@ -832,7 +832,7 @@ class Controller:
         skip one; each is still solved about every len / k ticks."""
         factors = jnp.asarray(self.config.cold_starts, dtype)
         n, k = len(self.config.cold_starts), self.config.cold_starts_per_tick
-        if k == 0 or k == n:
+        if k == 0 or k >= n:
             return factors
         # the tick's index mod n in floating point: no integer overflow at any clock time
         tick = jnp.floor(jnp.asarray(t, dtype) / self.config.dt + 0.5)

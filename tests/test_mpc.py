@@ -212,8 +212,8 @@ def test_validation_errors(params, controller):
     ("mu_init", 0.0), ("actuation_latency", -0.001), ("actuation_latency", 0.05),
     ("cold_starts", (-1.0,)), ("cold_starts", [1.0]), ("cold_starts", (float("nan"),)),
     ("cold_start_margin", -0.1), ("cold_start_margin", float("inf")),
-    ("cold_start_clearance", -0.01), ("cold_starts_per_tick", 3),
-    ("cold_starts_per_tick", -1), ("cold_starts_per_tick", 1.0),
+    ("cold_start_clearance", -0.01), ("cold_starts_per_tick", -1),
+    ("cold_starts_per_tick", 1.0), ("cold_starts_per_tick", True),
     ("thrust_gain_rate", -0.1), ("thrust_gain_rate", 1.5), ("thrust_gain_limits", (1.1, 1.2)),
     ("thrust_gain_limits", (0.9,)), ("thrust_gain_limits", (0.0, 1.2)),
     ("return_time", -1.0), ("return_speed", float("nan")), ("vane_margin", 0.0),
@@ -644,6 +644,10 @@ def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
         1.0, 0.3, 1.0, 0.3, 1.0]
     np.testing.assert_array_equal(multi.start_thrusts(0.09), [1.0, 0.3])
     assert float(turns.start_thrusts(2.0**40 * config.dt)[0]) == 1.0  # no int overflow
+    # as many per tick as there are starts, or more: all of them, and none where none
+    many = mpc.Controller(dataclasses.replace(multi.config, cold_starts_per_tick=5))
+    np.testing.assert_array_equal(many.start_thrusts(0.03), [1.0, 0.3])
+    assert mpc.MPCConfig(cold_starts=()).cold_starts_per_tick == 1  # the default serves it
     for k in range(2):
         assert float(solve(turns, x, cs, k * config.dt).cost) == pytest.approx(
             min(costs[0], costs[1 + k]), rel=1e-9)
