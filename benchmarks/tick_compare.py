@@ -3,7 +3,7 @@
     python benchmarks/tick_compare.py --base edc4ccf                 # hop and traverse
     python benchmarks/tick_compare.py --base HEAD~1 --scenarios hop --rounds 8
     python benchmarks/tick_compare.py --base HEAD~1 --tag _starts    # ..._starts_cpu.json
-    python benchmarks/tick_compare.py --mpc cold_starts_per_tick=1    # a setting against HEAD
+    python benchmarks/tick_compare.py --mpc cold_starts_per_tick=0    # a setting against HEAD
     python benchmarks/tick_compare.py --smoke                        # CI: HEAD against itself
 
 Timings on a shared machine drift by 20 to 40 % between runs, so a change to the tick

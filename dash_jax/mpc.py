@@ -32,8 +32,9 @@ Choices the paper leaves open, made here:
   that the single-shooting start passes or survives (`montecarlo_baseline.py`, LCP
   plant, seeds 0 to 49), and in the ideal loop it hopped less.
 - Several starts (`MPCConfig.cold_starts`): besides the warm start, constant
-  hover-thrust and minimum-thrust guesses are solved side by side (vmap) every tick and
-  the cheaper feasible plan is executed. The contact problem has local minima: a warm
+  hover-thrust and minimum-thrust guesses are solved side by side (vmap), one of them
+  per tick in turn (`MPCConfig.cold_starts_per_tick`), and the cheaper feasible plan is
+  executed. The contact problem has local minima: a warm
   plan that lands keeps landing while a plan that stays in flight and pitches back can
   cost a third as much, and a plan that hovers keeps hovering where landing and hopping
   cost less; a fresh start can find the other. This is the "several warm starts, cheaper plan kept"
@@ -230,26 +231,30 @@ class MPCConfig:
     against `montecarlo_factors_lcp_s26sf05_traverse48_cpu.json`, variant 1);
     cold_starts_per_tick: how many of the cold starts each tick solves beside the warm
     start, in turn (`Controller.start_thrusts`; 0, or at least their number: all of them
-    every tick, so the default serves `cold_starts=()` and a single start alike). The vmapped
-    solve costs about in proportion to its width on a CPU, so 1 of the 2 default starts
-    (width 2, not 3) makes the tick 0.76 times as long on hop and 0.68 on traverse
-    (medians interleaved in one process on this 2-core CPU, 60 model-following ticks x 6
-    rounds; `benchmarks/results/tick_compare_rotation_cpu.json`, `python
-    benchmarks/tick_compare.py --mpc cold_starts_per_tick=1 --tag _rotation`), while each
-    start still comes every other tick. 1 by default since session 32, judged by the
-    Monte Carlo harness, default distributions, same seeds, successes / crashes with it
-    against every start every tick: hop seeds 0 to 999 867 / 19 against 864 / 19 (47
-    trials succeed with it alone, 44 without it alone, p = 0.83; both on one NVIDIA
-    H200), traverse seeds 0 to 699 547 / 27 against 552 / 21 (63 / 68, p = 0.73;
-    crashes 20 / 14 seed by seed, p = 0.39; keep-out violations 18 against 24; it on an
-    H200, the baseline on an H100)
+    every tick, so the default serves `cold_starts=()` and a single start alike). The
+    vmapped solve costs about in proportion to its width on a CPU, so 1 of the 2 default
+    starts (width 2, not 3) makes the tick 0.76 times as long on hop and 0.68 on
+    traverse (medians interleaved in one process on this 2-core CPU, 60 model-following
+    ticks x 6 rounds; `benchmarks/results/tick_compare_rotation_cpu.json`, made by
+    `python benchmarks/tick_compare.py --mpc cold_starts_per_tick=1 --tag _rotation` at
+    85921e8, when 0 was the default; now `--base 85921e8` alone compares the same),
+    while each start still comes every other tick. On the robot t is the tick's clock
+    time: ticks that overrun to exactly two periods each would solve the same start
+    every tick (a tick counter in the controller state would not; not done). 1 by
+    default since session 32, judged by the Monte Carlo harness, default distributions,
+    same seeds, successes / crashes with it against every start every tick: hop seeds 0
+    to 999 867 / 19 against 864 / 19 (47 trials succeed with it alone, 44 without it
+    alone, p = 0.83; both on one NVIDIA H200), traverse seeds 0 to 699 547 / 27 against
+    552 / 21 (63 / 68, p = 0.73; crashes 20 / 14 seed by seed, p = 0.39; keep-out
+    violations 18 against 24; it on an H200, the baseline on an H100)
     (`benchmarks/results/montecarlo_factors_lcp_s32rot_{hop1000,traverse700}_gpu.json`
     against `montecarlo_factors_lcp_s31csc_hop500_gpu.json`,
     `montecarlo_factors_lcp_s32def5xx_hop500_gpu.json` (seeds 500 to 999) and
     `montecarlo_factors_lcp_s31acc04csc_traverse1000_gpu.json`, made by `python
     benchmarks/montecarlo_factors.py --trials N --batch N --scenarios S --arms all
-    --save-reports --mpc cold_starts_per_tick=1`); on this 2-core CPU hop seeds 0 to 95
-    87 / 1 against 91 / 1 (p = 0.22), traverse seeds 0 to 47 34 / 1 against 36 / 2
+    --save-reports --mpc cold_starts_per_tick=1` before the change; every start every
+    tick is now `--mpc cold_starts_per_tick=0`); on this 2-core CPU hop seeds 0 to 95 87
+    / 1 against 91 / 1 (p = 0.22), traverse seeds 0 to 47 34 / 1 against 36 / 2
     (`montecarlo_factors_lcp_s32{rot,def}_traverse48_cpu.json`,
     `montecarlo_factors_lcp_s32rot_hop96_cpu.json` against
     `montecarlo_factors_lcp_s31csc_hop96_cpu.json`). No difference either way that these
