@@ -160,7 +160,9 @@ def main(argv=None):
                         help="seeds first .. first + trials - 1 (the label gains _from<N>)")
     parser.add_argument("--cold-starts", type=float, nargs="*", default=None,
                         help="MPCConfig.cold_starts (thrust-to-weight ratios of the extra "
-                             "starts; default MPCConfig's); the label gains _cold<F>_...")
+                             "starts; default MPCConfig's; solved MPCConfig.cold_starts_per_tick "
+                             "per tick in turn, --mpc cold_starts_per_tick=0 for all); the "
+                             "label gains _cold<F>_...")
     parser.add_argument("--mpc", nargs="*", default=[], metavar="FIELD=VALUE",
                         help="other MPCConfig fields (Python literals), e.g. "
                              "thrust_gain_rate=0; the label gains _<field><value>")

@@ -834,7 +834,8 @@ class Controller:
         every one of `cold_starts`, or, with `cold_starts_per_tick` k > 0, k of them in
         turn: on tick i = round(t / dt) those from index i k (mod their number) on. On
         the robot t is the tick's clock time, so an irregular tick may repeat a start or
-        skip one; each is still solved about every len / k ticks."""
+        skip one, and ticks that each overrun to exactly two periods (n = 2, k = 1) would
+        solve the same start every time (see `MPCConfig.cold_starts_per_tick`)."""
         factors = jnp.asarray(self.config.cold_starts, dtype)
         n, k = len(self.config.cold_starts), self.config.cold_starts_per_tick
         if k == 0 or k >= n:
