@@ -238,9 +238,10 @@ class MPCConfig:
     ticks x 6 rounds; `benchmarks/results/tick_compare_rotation_cpu.json`, made by
     `python benchmarks/tick_compare.py --mpc cold_starts_per_tick=1 --tag _rotation` at
     85921e8, when 0 was the default; now `--base 85921e8` alone compares the same),
-    while each start still comes every other tick. On the robot t is the tick's clock
-    time: ticks that overrun to exactly two periods each would solve the same start
-    every tick (a tick counter in the controller state would not; not done). 1 by
+    while each start still comes every other tick. The turn is counted by the
+    controller state (`ControllerState.turn`), not taken from the tick's time, so ticks
+    that overrun (on the robot, t is clock time) still alternate the starts; in the
+    harness's loop, ticks at k dt from 0, both give the same starts (session 33). 1 by
     default since session 32, judged by the Monte Carlo harness, default distributions,
     same seeds, successes / crashes with it against every start every tick: hop seeds 0
     to 999 867 / 19 against 864 / 19 (47 trials succeed with it alone, 44 without it
@@ -616,7 +617,10 @@ class ControllerState(NamedTuple):
     """Carried between ticks. U [N, 5] and X [N+1, 15]: the last plan; multipliers
     [N, nc]; age: ticks since the last good solve; t: time of the last tick [s];
     sent [2, 5]: the controls of the last two commands, newest first (`predict`);
-    thrust_gain: the model's thrust gain estimate (`estimation`, 1 at the start)."""
+    thrust_gain: the model's thrust gain estimate (`estimation`, 1 at the start);
+    turn (int32): the index of the first cold start the next tick solves
+    (`Controller.start_thrusts`), advanced by `cold_starts_per_tick` modulo their
+    number on every tick, whatever the tick's time."""
 
     U: jnp.ndarray
     X: jnp.ndarray
@@ -625,6 +629,7 @@ class ControllerState(NamedTuple):
     t: jnp.ndarray
     sent: jnp.ndarray
     thrust_gain: jnp.ndarray
+    turn: jnp.ndarray
 
 
 class ControlInfo(NamedTuple):
@@ -748,7 +753,7 @@ class Controller:
         nc = len(task_lib.KEEP_OUT_FRAMES) * task.obstacles.radius.shape[0]
         return ControllerState(U, X, jnp.zeros((N, nc), dtype), jnp.asarray(0),
                                jnp.asarray(t, dtype), jnp.tile(U[0], (2, 1)),
-                               jnp.asarray(1.0, dtype))
+                               jnp.asarray(1.0, dtype), jnp.asarray(0, jnp.int32))
 
     def problem_data(self, task: Task, t, dtype=float) -> ProblemData:
         """The solver's data at time t [s]: the task and its reference at the knots."""
@@ -829,27 +834,29 @@ class Controller:
             task.reference, energy=e_ref))
         return _sanitized(ProblemData(task, X_ref)), limited
 
-    def start_thrusts(self, t, dtype=float):
-        """The thrust-to-weight ratios of the cold starts solved on the tick at t [s]:
-        every one of `cold_starts`, or, with `cold_starts_per_tick` k > 0, k of them in
-        turn: on tick i = round(t / dt) those from index i k (mod their number) on. On
-        the robot t is the tick's clock time, so an irregular tick may repeat a start or
-        skip one, and ticks that each overrun to exactly two periods (n = 2, k = 1) would
-        solve the same start every time (see `MPCConfig.cold_starts_per_tick`)."""
+    def start_thrusts(self, turn=0, dtype=float):
+        """The thrust-to-weight ratios of the cold starts a tick solves: every one of
+        `cold_starts`, or, with `cold_starts_per_tick` k > 0, k of them in turn: those
+        from index `turn` (`ControllerState.turn`, mod their number) on."""
         factors = jnp.asarray(self.config.cold_starts, dtype)
         n, k = len(self.config.cold_starts), self.config.cold_starts_per_tick
         if k == 0 or k >= n:
             return factors
-        # the tick's index mod n in floating point: no integer overflow at any clock time
-        tick = jnp.floor(jnp.asarray(t, dtype) / self.config.dt + 0.5)
-        first = jnp.mod(tick * k, n).astype(jnp.int32)
-        return factors[(first + jnp.arange(k)) % n]
+        return factors[(jnp.asarray(turn, jnp.int32) + jnp.arange(k)) % n]
 
-    def solve(self, x, data: ProblemData, cs: ControllerState,
-              t=0.0) -> ilqr.ILQRSolution:
+    def next_turn(self, turn):
+        """`ControllerState.turn` after a tick: advanced by `cold_starts_per_tick` modulo
+        the number of cold starts (0 where every start is solved on every tick). Kept in
+        [0, n), so it never overflows."""
+        n, k = len(self.config.cold_starts), self.config.cold_starts_per_tick
+        if k == 0 or k >= n:
+            return jnp.zeros_like(turn)
+        return (turn + k) % n
+
+    def solve(self, x, data: ProblemData, cs: ControllerState) -> ilqr.ILQRSolution:
         """Stage 4: box-constrained FDDP from x, warm-started with the previous controls
         and multipliers shifted by one knot, and, side by side (vmap), from each of the
-        tick's cold starts (`start_thrusts` at t [s]: constant thrust, zero vanes). The
+        tick's cold starts (`start_thrusts` of `cs.turn`: constant thrust, zero vanes). The
         cheapest solution is kept (`best_start`).
 
         Why several starts: the problem is not convex (contact), and the warm start
@@ -870,7 +877,7 @@ class Controller:
         params = data.task.params
         weight = params.total_mass * params.gravity / data.thrust_gain
         cold = jax.vmap(lambda f: self.constant_thrust_controls(params, f * weight, x.dtype))(
-            self.start_thrusts(t, x.dtype))
+            self.start_thrusts(cs.turn, x.dtype))
         sols = jax.vmap(lambda U0: ilqr.solve_box(
             self.problem, x, U0, lower, upper, data, config,
             multipliers=multipliers))(jnp.concatenate([U_warm[None], cold]))
@@ -978,14 +985,15 @@ class Controller:
         x_plan = self.filter(task, check, x_plan, t, cs)
         data, limited = self.govern_reference(task, x_plan, t_plan)
         data = data._replace(thrust_gain=gain)
-        sol = self.solve(x_plan, data, cs, t)
+        sol = self.solve(x_plan, data, cs)
         plan = self.choose_plan(sol, check.usable, task.params, cs, gain)
         violation = jnp.maximum(sol.max_violation - self.config.keep_out_margin, 0.0)
         status = self.status(check, plan, violation, limited)
         new_state = ControllerState(plan.U, plan.X, plan.multipliers,
                                     jnp.where(plan.solved, 0, cs.age + 1),
                                     jnp.asarray(t, x.dtype),
-                                    jnp.stack([plan.U[0], cs.sent[0]]), gain)
+                                    jnp.stack([plan.U[0], cs.sent[0]]), gain,
+                                    self.next_turn(cs.turn))
         params = task.params
         phi = jax.vmap(lambda xk: signed_distance(
             data.task.terrain, dynamics.foot_position(params, state.split(xk)[0]))[0])(plan.X)

@@ -298,6 +298,25 @@ def test_hover_tick_is_ok_and_holds_weight(params, controller, step):
     _assert_safe(params, command)
 
 
+def test_cold_start_turn_alternates_when_ticks_overrun(params, controller, step):
+    """The default solves one of its two cold starts per tick, in turn. The turn is
+    counted by the controller state, so ticks that each overrun to two periods (t = 0,
+    2 dt, 4 dt, ...: the same start at every tick if taken from round(t / dt)) still
+    alternate them, and so does a tick after a bad input."""
+    assert len(controller.config.cold_starts) == 2
+    assert controller.config.cold_starts_per_tick == 1
+    task = _hover_task(params)
+    x = state.make_state((0.0, 0.0, 1.5))
+    cs = controller.init(task, x)
+    assert cs.turn.dtype == jnp.int32 and int(cs.turn) == 0
+    turns = []
+    for i in range(4):
+        measured = x.at[0].set(jnp.nan) if i == 2 else x
+        _, cs, _ = step(task, measured, 2 * 0.03 * i, cs)
+        turns.append(int(cs.turn))
+    assert turns == [1, 0, 1, 0]
+
+
 @pytest.mark.parametrize("case", ["nan", "quaternion", "stale", "reference", "obstacle",
                                   "weights"])
 def test_bad_input_gives_the_shifted_plan(params, controller, step, case):
@@ -601,8 +620,8 @@ def test_thrust_floor_bounds_the_plans_thrust(params):
 
 
 def _far_warm_start(params):
-    """(config (horizon 6), task, x, controller state, jitted solve(controller, x, cs,
-    t=0)): a tilted, moving robot whose warm plan is far from hover (idle thrust, vanes
+    """(config (horizon 6), task, x, controller state, jitted solve(controller, x,
+    cs)): a tilted, moving robot whose warm plan is far from hover (idle thrust, vanes
     at their stops), so that the starts find different plans."""
     config = mpc.MPCConfig(horizon=6)
     task = _hover_task(params)
@@ -613,7 +632,7 @@ def _far_warm_start(params):
     cs = cs._replace(U=jnp.tile(jnp.array([float(params.thrust_min), vmax, vmax, -vmax, vmax]),
                                 (config.horizon, 1)))
     data = mpc.Controller(config).problem_data(task, 0.0)
-    solve = jax.jit(lambda c, x, cs, t=0.0: c.solve(x, data, cs, t), static_argnums=0)
+    solve = jax.jit(lambda c, x, cs: c.solve(x, data, cs), static_argnums=0)
     return config, task, x, cs, solve
 
 
@@ -637,17 +656,22 @@ def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
     assert float(best.cost) == pytest.approx(costs[int(np.argmin(discounted))], rel=1e-6)
     assert float(best.cost) < float(warm.cost), costs  # a cold start won here
     assert len(set(np.round(costs, 6))) == 3  # the starts found different plans
-    # cold_starts_per_tick 1: tick i = round(t / dt) solves the warm start and cold
-    # start i mod 2 alone, so its cost is the cheaper of those two
+    # cold_starts_per_tick 1: the tick with ControllerState.turn i solves the warm
+    # start and cold start i alone, so its cost is the cheaper of those two; the turn
+    # advances mod 2 on each tick
     turns = mpc.Controller(dataclasses.replace(multi.config, cold_starts_per_tick=1))
-    assert [float(turns.start_thrusts(k * config.dt)[0]) for k in range(5)] == [
-        1.0, 0.3, 1.0, 0.3, 1.0]
-    np.testing.assert_array_equal(multi.start_thrusts(0.09), [1.0, 0.3])
-    assert float(turns.start_thrusts(2.0**40 * config.dt)[0]) == 1.0  # no int overflow
+    turn, seen = cs.turn, []
+    for _ in range(5):
+        seen.append(float(turns.start_thrusts(turn)[0]))
+        turn = turns.next_turn(turn)
+        assert turn.dtype == jnp.int32 and 0 <= int(turn) < 2
+    assert seen == [1.0, 0.3, 1.0, 0.3, 1.0]
+    np.testing.assert_array_equal(multi.start_thrusts(1), [1.0, 0.3])
+    assert int(multi.next_turn(cs.turn)) == 0  # every start every tick: no turn
     # as many per tick as there are starts, or more: all of them, and none where none
     many = mpc.Controller(dataclasses.replace(multi.config, cold_starts_per_tick=5))
-    np.testing.assert_array_equal(many.start_thrusts(0.03), [1.0, 0.3])
+    np.testing.assert_array_equal(many.start_thrusts(1), [1.0, 0.3])
     assert mpc.MPCConfig(cold_starts=()).cold_starts_per_tick == 1  # the default serves it
     for k in range(2):
-        assert float(solve(turns, x, cs, k * config.dt).cost) == pytest.approx(
+        assert float(solve(turns, x, cs._replace(turn=jnp.int32(k))).cost) == pytest.approx(
             min(costs[0], costs[1 + k]), rel=1e-7)  # the two starts differ by 7e-7
