@@ -112,7 +112,13 @@ class ControlStatus(enum.IntEnum):
 class MPCConfig:
     """Static settings (changing one recompiles).
 
-    horizon N and dt [s] (paper: 20 x 0.03 s); iterations: iLQR iterations per tick (2:
+    horizon N and dt [s] (paper: 20 x 0.03 s; 30 knots were tried for the flight after
+    a hard push and not kept: default distributions, same seeds, successes / crashes hop
+    seeds 0 to 399 362 / 7 against 348 / 5, p = 0.098, traverse seeds 0 to 249 178 / 9
+    against 195 / 12, p = 0.05, at 1.5 times the knots;
+    `benchmarks/results/montecarlo_factors_lcp_s33h30_{hop400,traverse250}_gpu.json`,
+    one NVIDIA H100, `--mpc horizon=30`, against `..._s32rot_{hop1000,traverse700}_gpu.json`,
+    one H200); iterations: iLQR iterations per tick (2:
     the Monte Carlo harness, 24 seeds of each scenario under the default distributions,
     found 2 as robust as 6, at a third of the tick:
     `benchmarks/results/montecarlo_lcp_it{2,6}_cpu.json`; 1 iteration, today's other
