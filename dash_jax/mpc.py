@@ -247,7 +247,7 @@ class MPCConfig:
     while each start still comes every other tick. The turn is counted by the
     controller state (`ControllerState.turn`), not taken from the tick's time, so ticks
     that overrun (on the robot, t is clock time) still alternate the starts; in the
-    harness's loop, ticks at k dt from 0, both give the same starts (session 33). 1 by
+    harness's loop, ticks at i dt from 0, both give the same starts (session 33). 1 by
     default since session 32, judged by the Monte Carlo harness, default distributions,
     same seeds, successes / crashes with it against every start every tick: hop seeds 0
     to 999 867 / 19 against 864 / 19 (47 trials succeed with it alone, 44 without it
@@ -430,8 +430,23 @@ class MPCConfig:
     (`benchmarks/results/montecarlo_seeds_{hop,traverse}_tf6{,_from24}_cpu.json`,
     `montecarlo_seeds_fly_tf6_cpu.json`); but ideal-loop hopping in place then injects
     26.2 % of the hovering effort against 15.1 % (the paper's 26.78 % is the limit;
-    `scenarios_lcp_thrust_floor6.0_cpu.json`). Floors of 8 N and 4 N, hop seeds 0 to
-    23: 15 / 1 and 10 / 0 against 12 / 4 (`montecarlo_seeds_hop_tf8_vs_tf4_cpu.json`).
+    `scenarios_lcp_thrust_floor6.0_cpu.json` as committed before session 33). Floors of
+    8 N and 4 N, hop seeds 0 to 23: 15 / 1 and 10 / 0 against 12 / 4
+    (`montecarlo_seeds_hop_tf8_vs_tf4_cpu.json`).
+    Again with session 32's defaults, at 6 N, default distributions, same seeds,
+    successes / crashes: hop seeds 0 to 499 429 / 5 against 428 / 9 (45 trials succeed
+    with the floor alone, 44 without it alone, p = 1), traverse seeds 0 to 199 162 / 8
+    against 156 / 10 (23 / 17, p = 0.43), the floor on one NVIDIA H100, the default on
+    one H200 (`benchmarks/results/montecarlo_factors_lcp_s33tf6_{hop500,traverse200}_gpu.json`
+    against `..._s32rot_{hop1000,traverse700}_gpu.json`, `--mpc thrust_floor=6.0`); the
+    ideal-loop hop injects 26.1 % of the hovering effort
+    (`scenarios_lcp_thrust_floor6.0_cpu.json`, rerun). Still off. A warning on how
+    such levers are screened: 48 seeds picked from the default's 1000-trial report (32
+    it failed, 16 it passed; `benchmarks/montecarlo_seeds.py --pick failed:0:32
+    succeeded:0:16 --mpc-b thrust_floor=6.0`) gave 35 / 1 against 17 / 3 on this CPU
+    (p = 3e-4; `montecarlo_seeds_hop_s33tf6_hopfail_cpu.json`), the CPU matching the
+    GPU's outcomes seed by seed in 47 of 48 (default) and 42 of 48 (floor): a sample
+    of one arm's failures shows the other arm's rescues and hides its losses.
     """
 
     horizon: int = 20
@@ -626,7 +641,8 @@ class ControllerState(NamedTuple):
     thrust_gain: the model's thrust gain estimate (`estimation`, 1 at the start);
     turn (int32): the index of the first cold start the next tick solves
     (`Controller.start_thrusts`), advanced by `cold_starts_per_tick` modulo their
-    number on every tick, whatever the tick's time."""
+    number on every tick, whatever the tick's time (0 where every start is solved on
+    every tick; `Controller.next_turn`)."""
 
     U: jnp.ndarray
     X: jnp.ndarray

@@ -667,11 +667,18 @@ def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
         assert turn.dtype == jnp.int32 and 0 <= int(turn) < 2
     assert seen == [1.0, 0.3, 1.0, 0.3, 1.0]
     np.testing.assert_array_equal(multi.start_thrusts(1), [1.0, 0.3])
-    assert int(multi.next_turn(cs.turn)) == 0  # every start every tick: no turn
+    assert int(multi.next_turn(jnp.int32(1))) == 0  # every start every tick: no turn
     # as many per tick as there are starts, or more: all of them, and none where none
     many = mpc.Controller(dataclasses.replace(multi.config, cold_starts_per_tick=5))
     np.testing.assert_array_equal(many.start_thrusts(1), [1.0, 0.3])
     assert mpc.MPCConfig(cold_starts=()).cold_starts_per_tick == 1  # the default serves it
+    by_turn = [float(solve(turns, x, cs._replace(turn=jnp.int32(k))).cost) for k in range(2)]
+    for k in range(2):  # vmapped and single solves differ by 7e-7
+        assert by_turn[k] == pytest.approx(min(costs[0], costs[1 + k]), rel=1e-7)
+    # the two starts' plans cost nearly the same here (6e-3 of 8951), so which start a
+    # turn solved is told apart by the same program with the starts in the other order
+    swapped = mpc.Controller(dataclasses.replace(turns.config, cold_starts=(0.3, 1.0)))
+    assert by_turn[0] != by_turn[1]
     for k in range(2):
-        assert float(solve(turns, x, cs._replace(turn=jnp.int32(k))).cost) == pytest.approx(
-            min(costs[0], costs[1 + k]), rel=1e-7)  # the two starts differ by 7e-7
+        assert float(solve(swapped, x, cs._replace(turn=jnp.int32(1 - k))).cost) == (
+            pytest.approx(by_turn[k], rel=1e-12, abs=0.0))
