@@ -861,19 +861,25 @@ class Controller:
         `cold_starts`, or, with `cold_starts_per_tick` k > 0, k of them in turn: those
         from index `turn` (`ControllerState.turn`, mod their number) on."""
         factors = jnp.asarray(self.config.cold_starts, dtype)
-        n, k = len(self.config.cold_starts), self.config.cold_starts_per_tick
-        if k == 0 or k >= n:
+        k = self._starts_in_turn()
+        if not k:
             return factors
-        return factors[(jnp.asarray(turn, jnp.int32) + jnp.arange(k)) % n]
+        return factors[(jnp.asarray(turn, jnp.int32) + jnp.arange(k)) % len(factors)]
 
     def next_turn(self, turn):
         """`ControllerState.turn` after a tick: advanced by `cold_starts_per_tick` modulo
         the number of cold starts (0 where every start is solved on every tick). Kept in
         [0, n), so it never overflows."""
-        n, k = len(self.config.cold_starts), self.config.cold_starts_per_tick
-        if k == 0 or k >= n:
+        k = self._starts_in_turn()
+        if not k:
             return jnp.zeros_like(turn)
-        return (turn + k) % n
+        return (turn + k) % len(self.config.cold_starts)
+
+    def _starts_in_turn(self) -> int:
+        """How many cold starts a tick solves in turn: `cold_starts_per_tick`, or 0 where
+        that means every start on every tick (0, or at least their number)."""
+        n, k = len(self.config.cold_starts), self.config.cold_starts_per_tick
+        return k if 0 < k < n else 0
 
     def solve(self, x, data: ProblemData, cs: ControllerState) -> ilqr.ILQRSolution:
         """Stage 4: box-constrained FDDP from x, warm-started with the previous controls
