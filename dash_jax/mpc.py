@@ -127,7 +127,14 @@ class MPCConfig:
     `benchmarks/results/montecarlo_factors_lcp_s30it1_hop96_cpu.json`, made by `python
     benchmarks/montecarlo_factors.py --trials 96 --scenarios hop --arms all --mpc
     iterations=1`, against `..._s29att1000_hop96_cpu.json`; its tick took 0.59 times as
-    long, 100 replayed hop states interleaved in one process, a script not committed);
+    long, 100 replayed hop states interleaved in one process, a script not committed;
+    again with session 32's defaults, one NVIDIA H100, same seeds as the default's H200
+    runs: hop seeds 0 to 699 618 / 17 against 604 / 12 (p = 0.22), but traverse seeds
+    0 to 499 335 / 44 against 390 / 22 (99 seeds pass with 2 alone, 44 with 1 alone,
+    p = 5e-6; crashes p = 0.001):
+    `benchmarks/results/montecarlo_factors_lcp_s34it1_{hop700,traverse500}_gpu.json`
+    against `..._s32rot_{hop1000,traverse700}_gpu.json`; the traverse needs the second
+    iteration);
     tolerance: the solve
     stops early once the expected cost decrease of a full step is below this (absolute,
     cost units); line_search: step lengths tried; contact: the model's time stepper (its
