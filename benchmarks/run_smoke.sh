@@ -30,7 +30,8 @@ fi
 lane_a=("mpc_profile.py" "mpc_step.py --dtypes float64" "scenarios.py" "start_costs.py")
 lane_b=("contact_step.py --dtypes float64" "vs_crocoddyl.py"
         "gait_sweep.py --grid att=20,400 --obstacle" "deploy_loop.py"
-        "montecarlo_scaling.py" "tick_compare.py")
+        "montecarlo_scaling.py" "tick_compare.py"
+        "montecarlo_compare.py --a benchmarks/results/montecarlo_factors_mjx_s34mjx_hop200_hop_all.json.gz --b benchmarks/results/montecarlo_factors_mjx_s31mjx_hop200_hop_all.json.gz")
 # Scripts not smoke-run here, with the reason.
 declare -A skipped=(
     [montecarlo_baseline.py]="its smoke run takes about 4 minutes of CPU; run it by hand"
