@@ -5,6 +5,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import tempfile
 import time
 import warnings
@@ -77,6 +78,18 @@ def output_dir(args) -> str:
     if args.smoke:
         return tempfile.mkdtemp(prefix="dash_bench_smoke_")
     return os.environ.get("DASH_BENCH_OUT", RESULTS)
+
+
+def interrupt_on_sigterm():
+    """Make SIGTERM raise KeyboardInterrupt, as SIGINT does, so a run stopped by
+    `timeout` (which sends SIGTERM) unwinds through its `finally` blocks and still
+    writes what it measured. The handler runs once the Python interpreter gets control,
+    i.e. after the XLA program in flight returns."""
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, handler)
 
 
 def write(name, payload, args=None):

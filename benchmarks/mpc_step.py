@@ -3,6 +3,8 @@
     python benchmarks/mpc_step.py                 # CPU, float64 and float32
     python benchmarks/mpc_step.py --smoke --dtypes float64    # CI: tiny, to a temp folder
     python benchmarks/mpc_step.py --compile-only              # start-up times only
+    python benchmarks/mpc_step.py --skip-ticks --skip-compile --duration 0.09 \
+        --sizes 4096 8192                                     # GPU: batch throughput only
 
 Writes benchmarks/results/mpc_step_<backend>.json with
 - tick latency of the jitted `Controller.step` (median, p99, iterations per tick),
@@ -21,7 +23,10 @@ Writes benchmarks/results/mpc_step_<backend>.json with
 
 Each of the three programs (the closed-loop tick, `Controller.step`, its vmap) is jitted
 once and shared by both scenarios and every batch size of one chunk. `--smoke`: 0.09 s
-of closed loop (3 ticks), one batch of 2, no compile-time measurement.
+of closed loop (3 ticks), one batch of 2, no compile-time measurement. `--skip-ticks`:
+no tick latency (the throughput's states still come from the closed-loop hop run; each
+tick-latency dtype is a compile of its own). A run stopped by SIGINT or SIGTERM (e.g.
+`timeout`) writes what it measured so far.
 """
 
 import argparse
@@ -41,7 +46,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _hlo import compiled_ops  # noqa: E402
-from _timing import add_output_args, cast, write  # noqa: E402
+from _timing import add_output_args, cast, interrupt_on_sigterm, write  # noqa: E402
 
 from dash_jax import DashParams, metrics, mpc, scenarios, sim  # noqa: E402
 
@@ -200,8 +205,8 @@ def run(args):
                "closed_loop_duration_s": duration}
     try:
         _run(Programs.make(mpc.Controller(cfg)), params, results, duration, sizes,
-             skip_compile, dtypes)
-    finally:  # a partial run (time limit: send SIGINT) still writes what it measured
+             skip_compile, dtypes, args.skip_ticks)
+    finally:  # a partial run (SIGINT or SIGTERM) still writes what it measured
         results["note"] = ("tick latency replays the closed-loop states; the goal is a "
                            "median of 2 ms on the CPU (15 x inside the 30 ms tick)")
         write("mpc_step", results, args)
@@ -222,7 +227,7 @@ def xla_ops(programs, params):
             "note": "data-dependent inner loops counted at one trip per entry"}
 
 
-def _run(programs, params, results, duration, sizes, skip_compile, dtypes):
+def _run(programs, params, results, duration, sizes, skip_compile, dtypes, skip_ticks):
     results["xla_ops_float64"] = xla_ops(programs, params)
     print("xla ops", results["xla_ops_float64"], flush=True)
     loops, compiled = {}, set()
@@ -230,7 +235,7 @@ def _run(programs, params, results, duration, sizes, skip_compile, dtypes):
         sc, res, info = closed_loop(programs, params, name, duration, compiled)
         loops[name] = (sc, res)
         results[f"closed_loop_{name}"] = info
-        for dtype in dtypes:
+        for dtype in () if skip_ticks else dtypes:
             key = f"tick_{name}_{dtype.name}"
             results[key] = tick_latency(programs, sc, res, dtype)
             print(key, results[key], flush=True)
@@ -255,7 +260,10 @@ if __name__ == "__main__":
     parser.add_argument("--compile-only", action="store_true",
                         help="only the start-up times (jit and aot.compiled_step, cold and "
                              "cached) and the operation counts, to mpc_compile_<backend>.json")
+    parser.add_argument("--skip-ticks", action="store_true",
+                        help="skip the tick latencies (closed loop and throughput only)")
     parser.add_argument("--skip-compile", action="store_true",
                         help="skip the cold / cached compile-time measurement (smoke: "
                              "always skipped)")
+    interrupt_on_sigterm()
     run(parser.parse_args())
