@@ -24,9 +24,11 @@ Writes benchmarks/results/mpc_step_<backend>.json with
 Each of the three programs (the closed-loop tick, `Controller.step`, its vmap) is jitted
 once and shared by both scenarios and every batch size of one chunk. `--smoke`: 0.09 s
 of closed loop (3 ticks), one batch of 2, no compile-time measurement. `--skip-ticks`:
-no tick latency (the throughput's states still come from the closed-loop hop run; each
-tick-latency dtype is a compile of its own). A run stopped by SIGINT or SIGTERM (e.g.
-`timeout`) writes what it measured so far.
+no tick latency and no operation count (each is a compile of the tick of its own; the
+throughput's states still come from the closed-loop hop run). On one H100 the operation
+count, the closed loop (72 s with its compile) and the float64 batch of 4096 (its
+compile) did not fit in 170 s. A run stopped by SIGINT or SIGTERM (e.g. `timeout`)
+writes what it measured so far.
 """
 
 import argparse
@@ -228,8 +230,9 @@ def xla_ops(programs, params):
 
 
 def _run(programs, params, results, duration, sizes, skip_compile, dtypes, skip_ticks):
-    results["xla_ops_float64"] = xla_ops(programs, params)
-    print("xla ops", results["xla_ops_float64"], flush=True)
+    if not skip_ticks:  # counted on the compiled tick: one more compile of it
+        results["xla_ops_float64"] = xla_ops(programs, params)
+        print("xla ops", results["xla_ops_float64"], flush=True)
     loops, compiled = {}, set()
     for name in ("hop", "traverse"):
         sc, res, info = closed_loop(programs, params, name, duration, compiled)
