@@ -87,6 +87,7 @@ def interrupt_on_sigterm():
     i.e. after the XLA program in flight returns."""
 
     def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one cannot cut the write
         raise KeyboardInterrupt(f"signal {signum}")
 
     signal.signal(signal.SIGTERM, handler)
@@ -103,8 +104,9 @@ def write(name, payload, args=None):
     os.makedirs(out, exist_ok=True)
     backend = jax.devices()[0].platform
     path = os.path.join(out, f"{name}_{backend}.json")
-    with open(path, "w") as f:
+    with open(path + ".part", "w") as f:  # replaced whole: never a truncated result file
         json.dump(payload, f, indent=2)
+    os.replace(path + ".part", path)
     print(json.dumps(payload, indent=2))
     print(f"wrote {path}")
     return path

@@ -93,6 +93,13 @@ def save_report(rep: dict, folder: str, name: str) -> str:
     return path
 
 
+def load_report(path: str) -> dict:
+    """A report written by `save_report` (gzipped) or `montecarlo.write_report` (JSON)."""
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        return json.load(f)
+
+
 def progress_printer(label: str, unit: str = "trials"):
     """A `montecarlo.run` progress callback that prints the label, the trials done and
     the running success and crash rates after every batch."""

@@ -9,73 +9,79 @@
 A lever's run is often split by seeds over several device calls (`montecarlo_factors.py
 --seeds ...`, one call's time limit), and its baseline is an earlier, larger run. This
 pools each side's reports (`montecarlo_factors.py --save-reports` or `montecarlo.run`
-reports, gzipped or not; a seed may appear once per side), keeps the seeds both sides
-ran, and compares them trial by trial (`montecarlo.paired`: McNemar's exact sign test on
-success and on crashes). No trial is rerun: the figures are those of the reports.
+reports, gzipped or not; a seed may appear once per side; one side's reports must share
+scenario, plant, trial length and distributions, and both sides all but the plant),
+keeps the seeds both sides ran, and compares them trial by trial (`montecarlo.paired`:
+McNemar's exact sign test on success and on crashes). No trial is rerun: the figures
+are those of the reports.
 Writes benchmarks/results/montecarlo_compare_<tag>_<backend>.json: the files, the
-common seeds' range and count, each side's successes, crashes and failed checks on
-those seeds, and the paired comparison.
+common seeds' range and count, each side's plant, devices, seeds left out, and
+successes, crashes and failed checks on the common seeds, and the paired comparison.
 """
 
 import argparse
-import gzip
-import json
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, write  # noqa: E402
+from montecarlo_baseline import load_report  # noqa: E402
 
 from dash_jax import montecarlo  # noqa: E402
 
 
-def load(path: str) -> dict:
-    """A per-trial report (JSON, gzipped when the name ends in .gz)."""
-    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
-        return json.load(f)
-
-
-def pooled(paths: list[str]) -> tuple[dict, str, str]:
-    """({seed: result} of the reports' trials, scenario, plant); raises ValueError when
-    the reports are of different scenarios or plants, or one seed appears twice."""
-    rows, kinds = {}, set()
+def pooled(paths: list[str]) -> tuple[dict, dict]:
+    """({seed: result} of the reports' trials, what they share: scenario, plant, trial
+    length, distributions and devices). Raises ValueError when the reports differ in
+    scenario, plant, trial length or distributions (e.g. two arms of
+    `montecarlo_factors.py`), hold several weight variants, or repeat a seed."""
+    rows, kinds, devices = {}, set(), set()
     for path in paths:
-        rep = load(path)
-        kinds.add((rep["scenario"], rep.get("plant")))
+        rep = load_report(path)
+        kinds.add((rep["scenario"], rep.get("plant"), rep["duration_s"],
+                   repr(sorted(rep["distributions"].items()))))
+        devices.add(rep["device"])
         for r in rep["results"]:
+            if "variant" in r:
+                raise ValueError(f"{path} holds several weight variants; compare one "
+                                 "(`montecarlo.split_variants`)")
             if r["seed"] in rows:
                 raise ValueError(f"seed {r['seed']} appears twice (again in {path})")
             rows[r["seed"]] = r
     if len(kinds) != 1:
-        raise ValueError(f"reports of different scenarios or plants: {sorted(kinds)}")
-    (scenario, plant), = kinds
-    return rows, scenario, plant
+        raise ValueError("the reports of one side differ in scenario, plant, trial length "
+                         f"or distributions: {sorted(k[:3] for k in kinds)}")
+    (scenario, plant, duration, dist), = kinds
+    return rows, {"scenario": scenario, "plant": plant, "duration_s": duration,
+                  "distributions": dist, "devices": sorted(devices)}
 
 
 def compare(paths_a: list[str], paths_b: list[str]) -> dict:
-    """The comparison of side a's and side b's reports on the seeds both ran (the same
-    scenario; the plants may differ, e.g. MJX against LCP)."""
-    (a, scenario, plant_a), (b, scenario_b, plant_b) = pooled(paths_a), pooled(paths_b)
-    if scenario != scenario_b:
-        raise ValueError(f"side a is {scenario!r}, side b {scenario_b!r}")
+    """The comparison of side a's and side b's reports on the seeds both ran: the same
+    scenario, trial length and distributions (the plants may differ, e.g. MJX against
+    LCP)."""
+    (a, info_a), (b, info_b) = pooled(paths_a), pooled(paths_b)
+    for key in ("scenario", "duration_s", "distributions"):
+        if info_a[key] != info_b[key]:
+            raise ValueError(f"the sides differ in {key}: {info_a[key]!r} against "
+                             f"{info_b[key]!r}")
     seeds = sorted(set(a) & set(b))
     if not seeds:
         raise ValueError("the two sides have no seed in common")
-    side = {}
-    for name, rows in (("a", a), ("b", b)):
+    out = {"scenario": info_a["scenario"], "duration_s": info_a["duration_s"],
+           "seeds": {"count": len(seeds), "first": seeds[0], "last": seeds[-1],
+                     "contiguous": seeds[-1] - seeds[0] + 1 == len(seeds)}}
+    for name, rows, info in (("a", a, info_a), ("b", b, info_b)):
         mine = [rows[s] for s in seeds]
-        checks = {}
-        for r in mine:
-            for c in r["failed_checks"]:
-                checks[c] = checks.get(c, 0) + 1
-        side[name] = {"successes": sum(r["success"] for r in mine),
-                      "crashes": sum(r["crashed"] for r in mine), "failed_checks": checks}
-    return {"scenario": scenario, "plants": {"a": plant_a, "b": plant_b},
-            "seeds": {"count": len(seeds), "first": seeds[0], "last": seeds[-1],
-                      "contiguous": seeds[-1] - seeds[0] + 1 == len(seeds)},
-            **side,
-            "paired": montecarlo.paired({"results": [a[s] for s in seeds]},
-                                        {"results": [b[s] for s in seeds]})}
+        rates = montecarlo.rates(mine)
+        out[name] = {"plant": info["plant"], "devices": info["devices"],
+                     "seeds_left_out": len(rows) - len(seeds),
+                     "successes": sum(r["success"] for r in mine),
+                     "crashes": sum(r["crashed"] for r in mine),
+                     "failed_checks": rates["failed_checks"]}
+    out["paired"] = montecarlo.paired({"results": [a[s] for s in seeds]},
+                                      {"results": [b[s] for s in seeds]})
+    return out
 
 
 def main(argv=None):

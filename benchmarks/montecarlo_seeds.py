@@ -27,8 +27,6 @@ be judged on the failure it is meant for.
 """
 
 import argparse
-import gzip
-import json
 import os
 import sys
 
@@ -40,6 +38,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import add_output_args, output_dir, write  # noqa: E402
 from montecarlo_baseline import (  # noqa: E402
     config_overrides,
+    load_report,
     overrides_suffix,
     progress_printer,
     save_report,
@@ -49,12 +48,6 @@ from dash_jax import montecarlo, scenarios  # noqa: E402
 
 KINDS = {"crashed": lambda r: r["crashed"], "succeeded": lambda r: r["success"],
          "failed": lambda r: not r["success"]}
-
-
-def load_report(path: str) -> dict:
-    opener = gzip.open if path.endswith(".gz") else open
-    with opener(path, "rt") as f:
-        return json.load(f)
 
 
 def pick(report: dict, specs) -> list[int]:

@@ -25,10 +25,9 @@ Each of the three programs (the closed-loop tick, `Controller.step`, its vmap) i
 once and shared by both scenarios and every batch size of one chunk. `--smoke`: 0.09 s
 of closed loop (3 ticks), one batch of 2, no compile-time measurement. `--skip-ticks`:
 no tick latency and no operation count (each is a compile of the tick of its own; the
-throughput's states still come from the closed-loop hop run). On one H100 the operation
-count, the closed loop (72 s with its compile) and the float64 batch of 4096 (its
-compile) did not fit in 170 s. A run stopped by SIGINT or SIGTERM (e.g. `timeout`)
-writes what it measured so far.
+throughput's states still come from the closed-loop hop run), written to
+mpc_step_throughput_<backend>.json so the full file stays. A run stopped by SIGINT or
+SIGTERM (e.g. `timeout`) writes what it measured so far, marked "interrupted".
 """
 
 import argparse
@@ -205,13 +204,18 @@ def run(args):
     results = {"mpc": {"horizon": cfg.horizon, "dt": cfg.dt, "iterations": cfg.iterations,
                        "solver": cfg.contact.solver},
                "closed_loop_duration_s": duration}
+    if args.skip_ticks:
+        results["skip_ticks"] = True
     try:
         _run(Programs.make(mpc.Controller(cfg)), params, results, duration, sizes,
              skip_compile, dtypes, args.skip_ticks)
-    finally:  # a partial run (SIGINT or SIGTERM) still writes what it measured
+    except KeyboardInterrupt:  # SIGINT or SIGTERM: a partial run says so
+        results["interrupted"] = True
+        raise
+    finally:  # ... and still writes what it measured
         results["note"] = ("tick latency replays the closed-loop states; the goal is a "
                            "median of 2 ms on the CPU (15 x inside the 30 ms tick)")
-        write("mpc_step", results, args)
+        write("mpc_step_throughput" if args.skip_ticks else "mpc_step", results, args)
 
 
 def xla_ops(programs, params):

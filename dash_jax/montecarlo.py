@@ -465,11 +465,14 @@ def report(name, results, duration, dist, config, wall_s, devices=None) -> dict:
     return {"scenario": name, "trials": len(results), "duration_s": duration,
             "device": f"{d.platform}:{getattr(d, 'device_kind', '')} x {len(devices)}",
             "plant": type(config.plant_kind).__name__, "wall_s": wall_s,
-            **_rates(results), "distributions": dataclasses.asdict(dist),
+            **rates(results), "distributions": dataclasses.asdict(dist),
             "results": results}
 
 
-def _rates(results) -> dict:
+def rates(results) -> dict:
+    """Of a list of per-trial results (`evaluate`): trials, success and crash rates with
+    95 % intervals (`wilson`), the count of each failed check, and the failed trials'
+    seeds, checks and crash reasons."""
     n = len(results)
     ok = sum(r["success"] for r in results)
     crashes = sum(r["crashed"] for r in results)
@@ -490,7 +493,7 @@ def split_variants(rep: dict, variants: int) -> list[dict]:
     out = []
     for v in range(variants):
         mine = [r for r in rep["results"] if r.get("variant", 0) == v]
-        out.append({**rep, **_rates(mine), "results": mine})
+        out.append({**rep, **rates(mine), "results": mine})
     return out
 
 
@@ -517,4 +520,4 @@ def factor_table(rep: dict) -> dict:
 
 __all__ = ["Distributions", "Trial", "draw", "traverse_duration", "default_duration",
            "STRIP_REACH", "HOPS_AFTER_TIME", "build", "Runner", "evaluate", "run", "report",
-           "write_report", "wilson", "paired", "factor_table", "MOVING"]
+           "write_report", "wilson", "paired", "rates", "factor_table", "MOVING"]

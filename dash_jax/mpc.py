@@ -134,7 +134,7 @@ class MPCConfig:
     p = 5e-6; crashes p = 0.001):
     `benchmarks/results/montecarlo_factors_lcp_s34it1_{hop700,traverse500}_gpu.json`
     against `..._s32rot_{hop1000,traverse700}_gpu.json`; the traverse needs the second
-    iteration. Three iterations (about 1.4 times the tick), traverse seeds 0 to 539:
+    iteration. Three iterations (1.5 times the iterations), traverse seeds 0 to 539:
     423 / 14 against 426 / 22 (success p = 0.85, crashes p = 0.18; seeds 0 to 299 gave
     7 against 14 crashes, 300 to 539 7 against 8), not adopted:
     `..._s34it3_traverse300_gpu.json`, `..._s34it3b_traverse240_gpu.json`);
