@@ -71,16 +71,15 @@ def compare(paths_a: list[str], paths_b: list[str]) -> dict:
     out = {"scenario": info_a["scenario"], "duration_s": info_a["duration_s"],
            "seeds": {"count": len(seeds), "first": seeds[0], "last": seeds[-1],
                      "contiguous": seeds[-1] - seeds[0] + 1 == len(seeds)}}
+    common = {}
     for name, rows, info in (("a", a, info_a), ("b", b, info_b)):
-        mine = [rows[s] for s in seeds]
-        rates = montecarlo.rates(mine)
+        common[name] = [rows[s] for s in seeds]
         out[name] = {"plant": info["plant"], "devices": info["devices"],
                      "seeds_left_out": len(rows) - len(seeds),
-                     "successes": sum(r["success"] for r in mine),
-                     "crashes": sum(r["crashed"] for r in mine),
-                     "failed_checks": rates["failed_checks"]}
-    out["paired"] = montecarlo.paired({"results": [a[s] for s in seeds]},
-                                      {"results": [b[s] for s in seeds]})
+                     "successes": sum(r["success"] for r in common[name]),
+                     "crashes": sum(r["crashed"] for r in common[name]),
+                     "failed_checks": montecarlo.rates(common[name])["failed_checks"]}
+    out["paired"] = montecarlo.paired({"results": common["a"]}, {"results": common["b"]})
     return out
 
 
