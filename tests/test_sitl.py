@@ -11,11 +11,17 @@ starts (their start-up overlaps the in-process tests), each shared by its checks
   and after fault_after, then SIGINT and its files.
 Each has a long --duration as a safety net only. The client's thread drains both links
 every millisecond (no socket buffer overflows) and streams setpoints at 50 Hz while
-`controls` is set, whatever the test is doing. Rates are checked on the packets' own
-time stamps (the emulator's plant clock: exact) and, generously, on the wall clock. One
+`controls` is set, whatever the test is doing. Python's cyclic garbage collector is off
+for the module: a full collection walks every message kept (0.4 s for 200k of them on an
+idle core here, longer on a loaded one), a pause that can outlast the offboard loss
+timeout; a CI run once saw the emulator leave OFFBOARD for AUTO.LAND in the middle of
+the hover. Every message is freed by reference counting; nothing here needs the
+collector. Rates are checked on the packets' own time stamps (the emulator's plant
+clock: exact) and, generously, on the wall clock. One
 XLA compilation cache serves both processes.
 """
 
+import gc
 import json
 import math
 import os
@@ -61,6 +67,8 @@ class Client:
         self.controls = None
         self.once = []
         self.sent = self.bad_sent = 0
+        self.newest_stamp = 0  # [us] the newest ODOMETRY's time_usec
+        self.stall = 0.0  # [s] the longest wall-clock pause of the thread's loop
         self.lock = threading.Lock()
         self.closed = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
@@ -73,14 +81,17 @@ class Client:
         self.mocap.close()
 
     def _loop(self):
-        next_setpoint = 0.0
+        next_setpoint, last = 0.0, time.monotonic()
         while not self.closed.is_set():
             with self.lock:
                 for link in (self.px4, self.mocap):
                     while (msg := link.recv_match(blocking=False)) is not None:
-                        self.log.setdefault(msg.get_type(), []).append((time.monotonic(),
-                                                                        msg))
+                        kind = msg.get_type()
+                        self.log.setdefault(kind, []).append((time.monotonic(), msg))
+                        if kind == "ODOMETRY":
+                            self.newest_stamp = max(self.newest_stamp, msg.time_usec)
                 now = time.monotonic()
+                self.stall, last = max(self.stall, now - last), now
                 if self.controls is not None and now >= next_setpoint:
                     next_setpoint = max(next_setpoint + 1.0 / SETPOINT_RATE, now)
                     controls = self.once.pop(0) if self.once else self.controls
@@ -114,9 +125,9 @@ class Client:
         `seconds` [s]: on a loaded machine it lags the wall clock (a CI run saw a
         third of real time while a test worker compiled beside it), and a manoeuvre
         timed on the wall clock would then last a third as long on the robot."""
-        stamp = lambda: max((m.time_usec for m in self.of("ODOMETRY")), default=0)
-        end = stamp() + seconds * 1e6
-        assert self.wait(timeout, lambda: stamp() >= end), "the emulator's clock stopped"
+        end = self.newest_stamp + seconds * 1e6
+        assert self.wait(timeout, lambda: self.newest_stamp >= end), \
+            "the emulator's clock stopped"
 
     def timed(self, kind, since=-math.inf, until=math.inf):
         with self.lock:
@@ -156,7 +167,8 @@ class Client:
     def heartbeat_until(self, predicate, since, timeout):
         """Wait for a HEARTBEAT after `since` with predicate(msg); its receipt time."""
         found = lambda: [t for t, m in self.timed("HEARTBEAT", since) if predicate(m)]
-        assert self.wait(timeout, found), "no such HEARTBEAT"
+        assert self.wait(timeout, found), \
+            f"no such HEARTBEAT (the client's longest stall so far {self.stall:.3f} s)"
         return found()[0]
 
 
@@ -350,6 +362,8 @@ def emulators(cache, standing, tmp_path_factory):
                        str(HEARTBEAT_RATE), "--noise", str(POSITION_NOISE), "0", "0", "0",
                        "0", "--seed", "3"]}
     clients, processes = {}, {}
+    collecting = gc.isenabled()
+    gc.disable()  # the module docstring says why
     try:
         for name in ("flight", "faults"):
             clients[name] = Client()
@@ -361,6 +375,8 @@ def emulators(cache, standing, tmp_path_factory):
             process.finish(timeout=0.1)
         for client in clients.values():
             client.close()
+        if collecting:
+            gc.enable()
 
 
 @pytest.fixture(scope="module")
@@ -569,11 +585,16 @@ def test_arming_and_thrust_commands(flight, standing):
     # the hover thrust carries the weight: the leg unloads and the robot holds or rises
     assert height.min() > z0 - float(params.leg_travel)
     assert height[-1] >= height[0] - 1e-3 and -hover[-1].vz > -0.05
+    # first: the stream never stopped long enough for the emulator to leave OFFBOARD
+    # (were it to, the climb below would fail for that reason, not for the thrust)
+    modes = [(_mode(m), protocol.is_armed(m.base_mode))
+             for m in c.of("HEARTBEAT", w["hover"] + 0.1, w["end"])]
+    assert modes and set(modes) == {("OFFBOARD", True)}, (
+        f"{sorted(set(modes))}; the client's longest stall {c.stall:.3f} s (offboard "
+        f"loss timeout {LOSS_TIMEOUT} s)")
     climb = c.of("ODOMETRY", w["high"], w["end"])
     rise = np.array([-m.vz for m in climb])  # NED: up is -z
     assert rise.max() > 0.5 and rise.max() > -hover[-1].vz + 0.3
-    assert all(protocol.is_armed(m.base_mode) and _mode(m) == "OFFBOARD"
-               for m in c.of("HEARTBEAT", w["hover"] + 0.1, w["end"]))
 
 
 def test_offboard_loss_lands_and_disarms(flight, standing):
