@@ -110,6 +110,23 @@ def test_sender_clock_sees_a_delayed_packet_as_old():
     assert 110.152 - local == pytest.approx(0.05, abs=1e-5)
 
 
+def test_gc_pauses_counts_each_collection_by_generation():
+    import gc
+
+    pauses = runtime.GcPauses()
+    gc.callbacks.append(pauses)
+    try:
+        gc.collect(0)
+        gc.collect(2)
+        gc.collect(2)
+    finally:
+        gc.callbacks.remove(pauses)
+    # a collection the interpreter starts on its own may land in between: at least these
+    counts = pauses.summary()["collections"]
+    assert counts[0] >= 1 and counts[2] >= 2
+    assert 0.0 < pauses.max_ms <= pauses.total_ms
+
+
 # ---- the leg estimate -------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def leg_estimate():

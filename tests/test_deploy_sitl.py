@@ -108,6 +108,11 @@ def test_stack_hops_then_lands_and_disarms(tmp_path, cache):
     assert summary["hops"] >= 3, summary["hops"]
     assert summary["max_tilt_deg"] < 20.0
     assert summary["horizontal_drift_m"] < 0.2
+    # the footer counts Python's collections (few: 3 in a 60 s hop) and their pauses
+    gc = data.footer["gc"]
+    assert len(gc["collections"]) == 3 and min(gc["collections"]) >= 0
+    assert 0.0 <= gc["max_ms"] <= gc["total_ms"] and (gc["max_ms"] > 0) == (
+        sum(gc["collections"]) > 0)
     # the MPC kept ticking all along the armed window (back to back when a tick is over
     # its period, as on a loaded 2-core machine): no gap over the overrun limit from the
     # window's start to its end. Not a tick count: that is a rate, which a loaded 2-core

@@ -55,6 +55,7 @@ OFFBOARD_PROOF_S, switch PX4 to OFFBOARD, arm, and start the MPC at t = 0.
 from __future__ import annotations
 
 import enum
+import gc
 import os
 import signal
 import sys
@@ -77,6 +78,37 @@ mavlink = protocol.mavlink
 CLOCK_DRIFT = 1e-4  # [s/s] allowed drift between a sender's clock and ours
 LANDING_GAIN = 2.0  # [1/s] vertical-speed loop of the landing
 LEG_RATE_WINDOW = 0.02  # [s] finite difference of the leg sensor
+
+
+class GcPauses:
+    """Pauses of Python's cyclic garbage collector, as `gc.callbacks` reports them: the
+    collections per generation, the longest and the total pause [ms] (`summary`; the
+    log's footer has them, counted from the setpoint stream before arming on). A
+    collection holds the GIL, so it stops every thread of the loop while it runs; a
+    full one in a process that has traced the controller walks about 220k objects in
+    about 0.2 s, six MPC periods. The loop allocates little that lives: a 60 s hop
+    against SITL on this 2-core CPU saw three generation-0 collections, the longest
+    0.06 ms (`benchmarks/results/deploy_loop_60s_cpu.json`), so the collector stays
+    on as it is (no `gc.freeze`); the count is there to show it if that changes."""
+
+    def __init__(self):
+        self.counts = [0, 0, 0]
+        self.max_ms = self.total_ms = 0.0
+        self._start = None
+
+    def __call__(self, phase, info):
+        if phase == "start":
+            self._start = time.perf_counter()
+        elif self._start is not None:
+            ms = (time.perf_counter() - self._start) * 1e3
+            self._start = None
+            self.counts[min(int(info["generation"]), 2)] += 1
+            self.max_ms = max(self.max_ms, ms)
+            self.total_ms += ms
+
+    def summary(self) -> dict:
+        return {"collections": list(self.counts), "max_ms": self.max_ms,
+                "total_ms": self.total_ms}
 
 
 class Phase(enum.IntEnum):
@@ -267,6 +299,7 @@ class Deploy:
         self.tick_started = None  # local start time of the MPC tick in progress
         self.counters = {"mpc_ticks": 0, "mpc_deadline_misses": 0, "att_ticks": 0,
                          "att_deadline_misses": 0, "sent": 0, "nonfinite_replaced": 0}
+        self.gc = GcPauses()  # counted from the setpoint stream before arming on
         self.log = None
         self._writer = None
 
@@ -664,6 +697,8 @@ class Deploy:
             return self._run()
         finally:
             self.stop_event.set()
+            if self.gc in gc.callbacks:
+                gc.callbacks.remove(self.gc)
             summary = self.summary()
             self._writer.write("footer", **summary)
             self._writer.close()
@@ -702,6 +737,7 @@ class Deploy:
                                detail={"p99_ms": p99, "budget_ms": cfg.tick_budget_ms},
                                phase="PREARM")
             return ExitCode.REFUSED
+        gc.callbacks.append(self.gc)
         att = threading.Thread(target=self._attitude_thread, daemon=True)
         att.start()  # streams stopped-motor setpoints: PX4's proof of life
         time.sleep(protocol.OFFBOARD_PROOF_S + 0.2)
@@ -748,7 +784,8 @@ class Deploy:
         c = dict(self.counters)
         c.update(fault=None if self.fault is None else
                  {"reason": self.fault[0], "detail": self.fault[1], "t": self.fault[2]},
-                 phase=self.phase.name, received=dict(self.meas.counts))
+                 phase=self.phase.name, received=dict(self.meas.counts),
+                 gc=self.gc.summary())
         return c
 
 
@@ -767,5 +804,5 @@ def main(config: DeployConfig, out=print) -> int:
         signal.signal(signal.SIGINT, previous)
 
 
-__all__ = ["Deploy", "DeployConfig", "ExitCode", "Phase", "SenderClock", "Measurements",
+__all__ = ["Deploy", "DeployConfig", "ExitCode", "GcPauses", "Phase", "SenderClock", "Measurements",
            "leg_estimate", "main"]
