@@ -17,8 +17,8 @@ idle core here, longer on a loaded one), a pause that can outlast the offboard l
 timeout; a CI run once saw the emulator leave OFFBOARD for AUTO.LAND in the middle of
 the hover. Every message is freed by reference counting; nothing here needs the
 collector. Rates are checked on the packets' own time stamps (the emulator's plant
-clock: exact) and, generously, on the wall clock. One
-XLA compilation cache serves both processes.
+clock: exact) and, generously, on the wall clock. One XLA compilation cache serves both
+processes.
 """
 
 import gc
@@ -68,7 +68,7 @@ class Client:
         self.once = []
         self.sent = self.bad_sent = 0
         self.newest_stamp = 0  # [us] the newest ODOMETRY's time_usec
-        self.stall = 0.0  # [s] the longest wall-clock pause of the thread's loop
+        self.stall = 0.0  # [s] the longest pause of the thread's loop while streaming
         self.lock = threading.Lock()
         self.closed = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
@@ -91,7 +91,9 @@ class Client:
                         if kind == "ODOMETRY":
                             self.newest_stamp = max(self.newest_stamp, msg.time_usec)
                 now = time.monotonic()
-                self.stall, last = max(self.stall, now - last), now
+                if self.controls is not None:  # a pause that could cost a setpoint
+                    self.stall = max(self.stall, now - last)
+                last = now
                 if self.controls is not None and now >= next_setpoint:
                     next_setpoint = max(next_setpoint + 1.0 / SETPOINT_RATE, now)
                     controls = self.once.pop(0) if self.once else self.controls
@@ -167,8 +169,9 @@ class Client:
     def heartbeat_until(self, predicate, since, timeout):
         """Wait for a HEARTBEAT after `since` with predicate(msg); its receipt time."""
         found = lambda: [t for t, m in self.timed("HEARTBEAT", since) if predicate(m)]
-        assert self.wait(timeout, found), \
-            f"no such HEARTBEAT (the client's longest stall so far {self.stall:.3f} s)"
+        assert self.wait(timeout, found), (
+            f"no such HEARTBEAT (the client's longest stall while streaming "
+            f"{self.stall:.3f} s)")
         return found()[0]
 
 
@@ -371,12 +374,12 @@ def emulators(cache, standing, tmp_path_factory):
                 "--duration", SAFETY_DURATION, "--out", str(folders[name])], cache)
         yield {name: (clients[name], processes[name], folders[name]) for name in processes}
     finally:
+        if collecting:
+            gc.enable()
         for process in processes.values():
             process.finish(timeout=0.1)
         for client in clients.values():
             client.close()
-        if collecting:
-            gc.enable()
 
 
 @pytest.fixture(scope="module")
@@ -580,18 +583,18 @@ def test_arming_and_thrust_commands(flight, standing):
     c = flight.client
     assert flight.stage("armed")["result"] == mav.MAV_RESULT_ACCEPTED
     w = flight.stage("maneuvers")
+    # first: the stream never stopped long enough for the emulator to leave OFFBOARD
+    # (were it to, the hover and climb checks below would fail for that reason)
+    modes = [(_mode(m), protocol.is_armed(m.base_mode))
+             for m in c.of("HEARTBEAT", w["hover"] + 0.1, w["end"])]
+    assert modes and set(modes) == {("OFFBOARD", True)}, (
+        f"{sorted(set(modes))}; the client's longest stall while streaming "
+        f"{c.stall:.3f} s (offboard loss timeout {LOSS_TIMEOUT} s)")
     hover = c.of("ODOMETRY", w["hover"] + 0.1, w["high"])
     height = np.array([-m.z for m in hover])
     # the hover thrust carries the weight: the leg unloads and the robot holds or rises
     assert height.min() > z0 - float(params.leg_travel)
     assert height[-1] >= height[0] - 1e-3 and -hover[-1].vz > -0.05
-    # first: the stream never stopped long enough for the emulator to leave OFFBOARD
-    # (were it to, the climb below would fail for that reason, not for the thrust)
-    modes = [(_mode(m), protocol.is_armed(m.base_mode))
-             for m in c.of("HEARTBEAT", w["hover"] + 0.1, w["end"])]
-    assert modes and set(modes) == {("OFFBOARD", True)}, (
-        f"{sorted(set(modes))}; the client's longest stall {c.stall:.3f} s (offboard "
-        f"loss timeout {LOSS_TIMEOUT} s)")
     climb = c.of("ODOMETRY", w["high"], w["end"])
     rise = np.array([-m.vz for m in climb])  # NED: up is -z
     assert rise.max() > 0.5 and rise.max() > -hover[-1].vz + 0.3

@@ -83,13 +83,14 @@ LEG_RATE_WINDOW = 0.02  # [s] finite difference of the leg sensor
 class GcPauses:
     """Pauses of Python's cyclic garbage collector, as `gc.callbacks` reports them: the
     collections per generation, the longest and the total pause [ms] (`summary`; the
-    log's footer has them, counted from the setpoint stream before arming on). A
-    collection holds the GIL, so it stops every thread of the loop while it runs; a
-    full one in a process that has traced the controller walks about 220k objects in
-    about 0.2 s, six MPC periods. The loop allocates little that lives: a 60 s hop
-    against SITL on this 2-core CPU saw three generation-0 collections, the longest
-    0.06 ms (`benchmarks/results/deploy_loop_60s_cpu.json`), so the collector stays
-    on as it is (no `gc.freeze`); the count is there to show it if that changes."""
+    log's footer has them, counted from the setpoint stream before arming on, or None
+    where the run ended before it). A collection holds the GIL, so it stops every
+    thread of the loop while it runs; a full one in a process that has traced the
+    controller walks about 220k objects in about 0.2 s, six MPC periods. The loop
+    allocates little that lives: a 60 s hop against SITL on this 2-core CPU saw three
+    generation-0 collections, the longest 0.06 ms
+    (`benchmarks/results/deploy_loop_60s_cpu.json`), so the collector stays on as it is
+    (no `gc.freeze`); the count is there to show it if that changes."""
 
     def __init__(self):
         self.counts = [0, 0, 0]
@@ -300,6 +301,7 @@ class Deploy:
         self.counters = {"mpc_ticks": 0, "mpc_deadline_misses": 0, "att_ticks": 0,
                          "att_deadline_misses": 0, "sent": 0, "nonfinite_replaced": 0}
         self.gc = GcPauses()  # counted from the setpoint stream before arming on
+        self.gc_counted = False  # whether the run got that far
         self.log = None
         self._writer = None
 
@@ -737,7 +739,8 @@ class Deploy:
                                detail={"p99_ms": p99, "budget_ms": cfg.tick_budget_ms},
                                phase="PREARM")
             return ExitCode.REFUSED
-        gc.callbacks.append(self.gc)
+        gc.callbacks.insert(0, self.gc)  # first: JAX's own callback's time is counted
+        self.gc_counted = True
         att = threading.Thread(target=self._attitude_thread, daemon=True)
         att.start()  # streams stopped-motor setpoints: PX4's proof of life
         time.sleep(protocol.OFFBOARD_PROOF_S + 0.2)
@@ -785,7 +788,7 @@ class Deploy:
         c.update(fault=None if self.fault is None else
                  {"reason": self.fault[0], "detail": self.fault[1], "t": self.fault[2]},
                  phase=self.phase.name, received=dict(self.meas.counts),
-                 gc=self.gc.summary())
+                 gc=self.gc.summary() if self.gc_counted else None)
         return c
 
 
