@@ -14,11 +14,11 @@ every millisecond (no socket buffer overflows) and streams setpoints at 50 Hz wh
 `controls` is set, whatever the test is doing. Python's cyclic garbage collector is off
 for the module: a full collection walks every message kept (0.4 s for 200k of them on an
 idle core here, longer on a loaded one), a pause that can outlast the offboard loss
-timeout; a CI run once saw the emulator leave OFFBOARD for AUTO.LAND in the middle of
-the hover. Every message is freed by reference counting; nothing here needs the
-collector. Rates are checked on the packets' own time stamps (the emulator's plant
-clock: exact) and, generously, on the wall clock. One XLA compilation cache serves both
-processes.
+timeout, after which the emulator leaves OFFBOARD (the likely cause of a CI run in
+which the robot did not climb and no AUTO.LAND came in time). Every message is freed
+by reference counting; nothing here needs the collector. Rates are checked on the
+packets' own time stamps (the emulator's plant clock: exact) and, generously, on the
+wall clock. One XLA compilation cache serves both processes.
 """
 
 import gc

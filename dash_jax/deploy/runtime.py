@@ -300,8 +300,7 @@ class Deploy:
         self.tick_started = None  # local start time of the MPC tick in progress
         self.counters = {"mpc_ticks": 0, "mpc_deadline_misses": 0, "att_ticks": 0,
                          "att_deadline_misses": 0, "sent": 0, "nonfinite_replaced": 0}
-        self.gc = GcPauses()  # counted from the setpoint stream before arming on
-        self.gc_counted = False  # whether the run got that far
+        self.gc = None  # GcPauses, from the setpoint stream before arming on
         self.log = None
         self._writer = None
 
@@ -699,7 +698,7 @@ class Deploy:
             return self._run()
         finally:
             self.stop_event.set()
-            if self.gc in gc.callbacks:
+            if self.gc is not None and self.gc in gc.callbacks:
                 gc.callbacks.remove(self.gc)
             summary = self.summary()
             self._writer.write("footer", **summary)
@@ -739,8 +738,8 @@ class Deploy:
                                detail={"p99_ms": p99, "budget_ms": cfg.tick_budget_ms},
                                phase="PREARM")
             return ExitCode.REFUSED
+        self.gc = GcPauses()
         gc.callbacks.insert(0, self.gc)  # first: JAX's own callback's time is counted
-        self.gc_counted = True
         att = threading.Thread(target=self._attitude_thread, daemon=True)
         att.start()  # streams stopped-motor setpoints: PX4's proof of life
         time.sleep(protocol.OFFBOARD_PROOF_S + 0.2)
@@ -788,7 +787,7 @@ class Deploy:
         c.update(fault=None if self.fault is None else
                  {"reason": self.fault[0], "detail": self.fault[1], "t": self.fault[2]},
                  phase=self.phase.name, received=dict(self.meas.counts),
-                 gc=self.gc.summary() if self.gc_counted else None)
+                 gc=None if self.gc is None else self.gc.summary())
         return c
 
 
