@@ -160,7 +160,7 @@ def test_hop_gap_after_push_is_the_longest_time_without_a_touchdown():
     of flight before the next touchdown at 6.0 s, then hops again: the gap after the push
     is 6.0 - 4.2 = 1.8 s (the touchdown at 4.2 s comes 0.2 s after the push), the gap
     over the whole run without the push the same; hovering after its touchdown at 6.6 s
-    to the end (10 s), 3.4 s."""
+    to the end (10 s), 3.4 s. A push after the run's end counts as none."""
     from dash_jax import scenarios
     r = _Result(T=2000)  # 10 s
     t = r.t
@@ -172,6 +172,8 @@ def test_hop_gap_after_push_is_the_longest_time_without_a_touchdown():
     assert scenarios.hop_gap_after_push(r, [4.0, np.inf]) == pytest.approx(1.8, abs=0.006)
     assert scenarios.hop_gap_after_push(r, []) == pytest.approx(1.8, abs=0.006)
     assert scenarios.hop_gap_after_push(r, [6.5]) == pytest.approx(0.6, abs=0.006)
+    # a push after the run's end is one the run did not reach (once a negative gap)
+    assert scenarios.hop_gap_after_push(r, [12.0]) == pytest.approx(1.8, abs=0.006)
     r.mode[t >= 7.15] = 0  # hovers after its touchdown at 6.6 s
     assert t[metrics.contact_phases(r.mode, r.plant_dt)][-1] == pytest.approx(6.6)
     assert scenarios.hop_gap_after_push(r, [4.0]) == pytest.approx(3.4)

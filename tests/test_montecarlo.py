@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -185,24 +186,26 @@ import jax
 jax.config.update("jax_enable_x64", True)
 from dash_jax import montecarlo, mpc
 ctrl = mpc.Controller(mpc.MPCConfig(horizon=5, iterations=2))
-rep = montecarlo.run("hop", 4, seed=3, duration=0.3, controller=ctrl, batch=4)
+rep = montecarlo.run("hop", 3, seed=11, duration=0.6, controller=ctrl, batch=3)
 print(json.dumps({"devices": len(jax.local_devices()),
                   "metrics": [r["metrics"] for r in rep["results"]]}))
 """
 
 
-def test_sharding_over_four_host_devices_changes_no_trial():
-    """The batch sharded over 4 (forced) CPU devices gives each trial the result it has
-    on one device."""
-    out = {}
-    for count in (1, 4):
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={count}",
-                   JAX_PLATFORMS="cpu")
-        run = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True,
-                             text=True, timeout=900, check=True)
-        out[count] = json.loads(run.stdout.strip().splitlines()[-1])
-    assert out[1]["devices"] == 1 and out[4]["devices"] == 4
-    for a, b in zip(out[1]["metrics"], out[4]["metrics"], strict=True):
+def test_sharding_over_four_host_devices_changes_no_trial(small_report):
+    """The batch sharded over 4 (forced) CPU devices, in a process of its own, gives
+    each trial the result it has on this process's one device: `small_report`'s run
+    (same seeds, controller and duration; its 3 trials padded to 4 there, one a
+    device)."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    run = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True,
+                         text=True, timeout=900, check=True)
+    sharded = json.loads(run.stdout.strip().splitlines()[-1])
+    assert len(jax.local_devices()) == 1 and sharded["devices"] == 4
+    one = [r["metrics"] for r in small_report[0]["results"]]
+    assert len(one) == len(sharded["metrics"]) == 3
+    for a, b in zip(one, sharded["metrics"], strict=True):
         for k, v in a.items():
             assert b[k] == pytest.approx(v, rel=1e-9, abs=1e-12) if v is not None else \
                 b[k] is None, k
