@@ -251,15 +251,15 @@ def recentre(result: sim.SimResult, push_times=()) -> dict:
 
 def hop_gap_after_push(result: sim.SimResult, push_times=()) -> float:
     """[s] The longest time without a touchdown (`metrics.contact_phases`) from the last
-    of push_times (infinite entries and those after the run's end, pushes the run did not
-    reach, ignored; none: the start) to the end of the run:
+    of push_times (infinite entries and those at or after the run's end, pushes the
+    plant never applied, ignored; none: the start) to the end of the run:
     the robustness issue's "hopping resumes within 2 s after a disturbance", measured
     directly. A robot that hovers from the push to the end scores the time from its
     last touchdown (or the push) to the end; one that hops on at 0.6 s per hop, 0.6.
     Reported, not a check: hop's acceptance check is the rate (`HOP_RATE`) over the
     whole run, which a flight of about 2 s after a hard push already fails."""
     t = np.asarray(result.t, float)
-    reached = [v for v in np.asarray(push_times, float).reshape(-1) if v <= t[-1]]
+    reached = [v for v in np.asarray(push_times, float).reshape(-1) if v < t[-1]]
     since = last_push(reached, float(t[0]))
     touchdowns = t[metrics.contact_phases(result.mode, result.plant_dt)]
     marks = np.concatenate([[since], touchdowns[touchdowns > since], [t[-1]]])

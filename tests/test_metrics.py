@@ -174,6 +174,8 @@ def test_hop_gap_after_push_is_the_longest_time_without_a_touchdown():
     assert scenarios.hop_gap_after_push(r, [6.5]) == pytest.approx(0.6, abs=0.006)
     # a push after the run's end is one the run did not reach (once a negative gap)
     assert scenarios.hop_gap_after_push(r, [12.0]) == pytest.approx(1.8, abs=0.006)
+    assert scenarios.hop_gap_after_push(r, [4.0, 12.0]) == pytest.approx(1.8, abs=0.006)
+    assert scenarios.hop_gap_after_push(r, [float(t[-1])]) == pytest.approx(1.8, abs=0.006)
     r.mode[t >= 7.15] = 0  # hovers after its touchdown at 6.6 s
     assert t[metrics.contact_phases(r.mode, r.plant_dt)][-1] == pytest.approx(6.6)
     assert scenarios.hop_gap_after_push(r, [4.0]) == pytest.approx(3.4)

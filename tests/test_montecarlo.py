@@ -8,7 +8,6 @@ import os
 import subprocess
 import sys
 
-import jax
 import numpy as np
 import pytest
 
@@ -192,17 +191,21 @@ print(json.dumps({"devices": len(jax.local_devices()),
 """
 
 
-def test_sharding_over_four_host_devices_changes_no_trial(small_report):
+def test_sharding_over_four_host_devices_changes_no_trial(small_report, small_runner):
     """The batch sharded over 4 (forced) CPU devices, in a process of its own, gives
-    each trial the result it has on this process's one device: `small_report`'s run
+    each trial the result it has on this process's one CPU device: `small_report`'s run
     (same seeds, controller and duration; its 3 trials padded to 4 there, one a
-    device)."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
+    device). Skipped where this process's run is not on one CPU device (a GPU, or
+    devices forced here too)."""
+    devices = small_runner.devices
+    if len(devices) != 1 or devices[0].platform != "cpu":
+        pytest.skip(f"the one-device reference needs one CPU device here, not {devices}")
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     run = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True,
                          text=True, timeout=900, check=True)
     sharded = json.loads(run.stdout.strip().splitlines()[-1])
-    assert len(jax.local_devices()) == 1 and sharded["devices"] == 4
+    assert sharded["devices"] == 4
     one = [r["metrics"] for r in small_report[0]["results"]]
     assert len(one) == len(sharded["metrics"]) == 3
     for a, b in zip(one, sharded["metrics"], strict=True):

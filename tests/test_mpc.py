@@ -598,7 +598,9 @@ def test_thrust_floor_bounds_the_plans_thrust(params):
     """`thrust_floor` F: the plans' thrust bound is max(T_min, min(F, T_max)) and the
     vanes' bounds are unchanged; above its hover target and rising, the unfloored plan
     asks for less thrust than F at some knot, the floored plan and its command for at
-    least F at every knot (`SHORT`). A negative floor is refused."""
+    least F at every knot (`SHORT`: the vanes unmargined, 20 ms of latency predicted
+    over, so the vane-margin test's compiled tick serves the unfloored plan). A negative
+    floor is refused."""
     lower0, upper0 = actuation.control_bounds(params)
     for floor, want in ((0.0, float(params.thrust_min)), (6.0, 6.0),
                         (1e3, float(params.thrust_max))):
@@ -678,7 +680,7 @@ def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
     by_turn = [float(solve(turns, x, cs._replace(turn=jnp.int32(k))).cost) for k in range(2)]
     for k in range(2):  # vmapped and single solves differ by 7e-7
         assert by_turn[k] == pytest.approx(min(costs[0], costs[1 + k]), rel=1e-7)
-    # which start a turn solved: the two turns' answers (the warm start's and the 0.3
-    # start's here) differ by more than the tolerance above (6e-3 of 8951), so a turn
-    # that solved the other cold start would fail it
+    # which start a turn solved: the two turns' answers differ (by 6e-3 of 8951 here)
+    # by more than the check's tolerance (rel 1e-7, 9e-4), so a turn that solved the
+    # other cold start would fail it
     assert abs(min(costs[0], costs[1]) - min(costs[0], costs[2])) > 3e-7 * max(costs), costs
