@@ -30,7 +30,16 @@ def controller():
 
 @pytest.fixture(scope="module")
 def step(controller):
-    return jax.jit(controller.step)
+    """The default controller's tick, jitted once for the whole file: the state's time is
+    always passed on (t when not given), so a call with and one without it share one
+    compiled program (the default's compile is the file's largest cost)."""
+    jitted = jax.jit(controller.step)
+
+    def tick(task, x, t, cs, state_time=None):
+        return jitted(task, x, t, cs, t if state_time is None else state_time)
+
+    tick.programs = jitted._cache_size
+    return tick
 
 
 def _hover_task(params, spheres=(), position=(0.0, 0.0, 1.5)):
@@ -333,7 +342,7 @@ def test_bad_input_gives_the_shifted_plan(params, controller, step, case):
         state_time = 0.03 - 2 * controller.config.max_state_age
     elif case == "reference":
         task = dataclasses.replace(task, reference=dataclasses.replace(
-            task.reference, positions=np.full((2, 3), np.nan)))
+            task.reference, positions=np.full_like(task.reference.positions, np.nan)))
     elif case == "obstacle":
         obs = task.obstacles
         task = dataclasses.replace(task, obstacles=dataclasses.replace(
@@ -449,7 +458,7 @@ def _primitives(jaxpr):
     return names
 
 
-def test_one_compiled_controller_serves_every_scenario(params, controller):
+def test_one_compiled_controller_serves_every_scenario(params, controller, step):
     """No mode logic: the controller's program has no branch (`cond`/`switch`) at all,
     and one compiled step serves hop, hover, fly and traverse, whose plans differ in
     contact (hopping plans touchdowns, flight plans none)."""
@@ -461,15 +470,15 @@ def test_one_compiled_controller_serves_every_scenario(params, controller):
     jaxpr = jax.make_jaxpr(controller.step)(sc.task, jnp.asarray(sc.x0), 0.0, cs).jaxpr
     names = _primitives(jaxpr)
     assert "while" in names and "cond" not in names and "switch" not in names
-    compiled = jax.jit(controller.step)
-    contacts = {}
-    for name, sc in scs.items():
+    contacts, programs = {}, []
+    for name, sc in scs.items():  # the file's one jitted tick: no compile after the first
         x0 = jnp.asarray(sc.x0)
         cs = controller.init(sc.task, x0)
         for i in range(3):
-            _, cs, info = compiled(sc.task, x0, 0.03 * i, cs)
+            _, cs, info = step(sc.task, x0, 0.03 * i, cs)
+            programs.append(step.programs())
         contacts[name] = np.asarray(info.contact)
-    assert compiled._cache_size() == 1
+    assert programs == [programs[0]] * len(programs), programs
     assert contacts["hop"].any() and contacts["traverse"].any()
     assert not contacts["fly"].any()
 
@@ -560,63 +569,78 @@ def test_best_start_keeps_the_cheapest_feasible_solution():
     assert pick([5.0, 3.0, 1.0], [tol, 0.0, inside], [ok] * 3, controller=strict) == 0
 
 
-def test_vane_margin_plans_with_weaker_vanes(params):
-    """`vane_margin` f: a tick on the task is the tick of the unmargined controller on
-    the task whose c4 is f times as large (the plan, the prediction and the cold state
-    use that model), and it differs from the unmargined tick on the task itself (short
-    horizon, one start, a tilted and turning state, 20 ms of latency to predict over).
-    The tick's time is a Python float, fixed at trace time: the state is fresh (the
-    freshness check once read `~True`, -2, as stale)."""
-    config = mpc.MPCConfig(horizon=6, cold_starts=(), actuation_latency=0.02,
-                           vane_margin=1.0)
-    task = _hover_task(params)
-    weak = dataclasses.replace(task, params=dataclasses.replace(params, c4=params.c4 * 0.8))
-    margined = mpc.Controller(dataclasses.replace(config, vane_margin=0.8))
-    plain = mpc.Controller(config)
-    assert plain.planning_task(task) is task
-    assert float(margined.planning_task(task).params.c4) == pytest.approx(0.8 * params.c4)
-    x = state.make_state((0.0, 0.0, 1.2), quat.from_axis_angle(jnp.array([1.0, 0, 0]), 0.03),
-                         0.0, (0.1, -0.05, 0.0), (0.1, 0.0, 0.0), 0.0)
-    tick = jax.jit(lambda c, task, cs: c.step(task, x, 0.0, cs), static_argnums=0)
-    a = tick(margined, task, margined.init(task, x))
-    b = tick(plain, weak, plain.init(weak, x))
-    c = tick(plain, task, plain.init(task, x))
-    for leaf_a, leaf_b in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b),
-                              strict=True):
-        np.testing.assert_allclose(np.asarray(leaf_a), np.asarray(leaf_b), atol=1e-12)
-    vanes_a, vanes_c = np.asarray(a[2].U[:, 1:]), np.asarray(c[2].U[:, 1:])
-    assert np.max(np.abs(vanes_a - vanes_c)) > 1e-3
-    assert int(a[2].status) == ControlStatus.OK
+# The short-horizon controller of the vane-margin and thrust-floor tests (one start, 20 ms
+# of latency to predict over, vanes unmargined).
+SHORT = mpc.MPCConfig(horizon=6, cold_starts=(), actuation_latency=0.02, vane_margin=1.0)
 
 
-def test_thrust_floor_bounds_the_plans_thrust(params):
-    """`thrust_floor` F: the plans' thrust bound is max(T_min, min(F, T_max)) and the
-    vanes' bounds are unchanged; above its hover target and rising, the unfloored plan
-    asks for less thrust than F at some knot, the floored plan and its command for at
-    least F at every knot (short horizon, one start). A negative floor is refused."""
-    lower0, upper0 = actuation.control_bounds(params)
-    for floor, want in ((0.0, float(params.thrust_min)), (6.0, 6.0),
-                        (1e3, float(params.thrust_max))):
-        c = mpc.Controller(mpc.MPCConfig(thrust_floor=floor))
-        lower, upper = c.plan_bounds(params)
-        assert float(lower[0]) == pytest.approx(want)
-        np.testing.assert_array_equal(np.asarray(lower[1:]), np.asarray(lower0[1:]))
-        np.testing.assert_array_equal(np.asarray(upper), np.asarray(upper0))
-    with pytest.raises(ValueError, match="thrust_floor"):
-        mpc.MPCConfig(thrust_floor=-1.0)
-    config = mpc.MPCConfig(horizon=6, cold_starts=())
-    task = _hover_task(params)
-    x = state.make_state((0.0, 0.0, 1.8), quat.from_axis_angle(jnp.array([1.0, 0, 0]), 0.02),
-                         0.0, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 0.0)
-    floored = mpc.Controller(dataclasses.replace(config, thrust_floor=8.0))
-    plain = mpc.Controller(config)
-    tick = jax.jit(lambda c, cs: c.step(task, x, 0.0, cs), static_argnums=0)
-    cmd_f, _, info_f = tick(floored, floored.init(task, x))
-    _, _, info_p = tick(plain, plain.init(task, x))
-    assert float(np.min(np.asarray(info_p.U[:, 0]))) < 8.0 - 1.0
-    assert float(np.min(np.asarray(info_f.U[:, 0]))) >= 8.0 - 1e-9
-    assert float(cmd_f.thrust) >= 8.0 - 1e-9
-    assert int(info_f.status) == ControlStatus.OK
+class TestShortController:
+    """The vane-margin and thrust-floor tests share one jitted tick (the controller is
+    static; the task, state and controller state traced), so the controller both use
+    compiles once. Its programs are freed when the class is done: each holds thousands of
+    memory maps (conftest's `_free_compiled_programs`), and the file's later tests
+    compile their own."""
+
+    @pytest.fixture(scope="class")
+    def tick(self):
+        tick = jax.jit(lambda c, task, x, cs: c.step(task, x, 0.0, cs), static_argnums=0)
+        yield tick
+        tick.clear_cache()
+
+    def test_vane_margin_plans_with_weaker_vanes(self, params, tick):
+        """`vane_margin` f: a tick on the task is the tick of the unmargined controller on
+        the task whose c4 is f times as large (the plan, the prediction and the cold state
+        use that model), and it differs from the unmargined tick on the task itself (`SHORT`,
+        a tilted and turning state).
+        The tick's time is a Python float, fixed at trace time: the state is fresh (the
+        freshness check once read `~True`, -2, as stale)."""
+        task = _hover_task(params)
+        weak = dataclasses.replace(task, params=dataclasses.replace(params, c4=params.c4 * 0.8))
+        margined = mpc.Controller(dataclasses.replace(SHORT, vane_margin=0.8))
+        plain = mpc.Controller(SHORT)
+        assert plain.planning_task(task) is task
+        assert float(margined.planning_task(task).params.c4) == pytest.approx(0.8 * params.c4)
+        x = state.make_state((0.0, 0.0, 1.2), quat.from_axis_angle(jnp.array([1.0, 0, 0]), 0.03),
+                             0.0, (0.1, -0.05, 0.0), (0.1, 0.0, 0.0), 0.0)
+        a = tick(margined, task, x, margined.init(task, x))
+        b = tick(plain, weak, x, plain.init(weak, x))
+        c = tick(plain, task, x, plain.init(task, x))
+        for leaf_a, leaf_b in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b),
+                                  strict=True):
+            np.testing.assert_allclose(np.asarray(leaf_a), np.asarray(leaf_b), atol=1e-12)
+        vanes_a, vanes_c = np.asarray(a[2].U[:, 1:]), np.asarray(c[2].U[:, 1:])
+        assert np.max(np.abs(vanes_a - vanes_c)) > 1e-3
+        assert int(a[2].status) == ControlStatus.OK
+
+
+    def test_thrust_floor_bounds_the_plans_thrust(self, params, tick):
+        """`thrust_floor` F: the plans' thrust bound is max(T_min, min(F, T_max)) and the
+        vanes' bounds are unchanged; above its hover target and rising, the unfloored plan
+        asks for less thrust than F at some knot, the floored plan and its command for at
+        least F at every knot (`SHORT`: the vanes unmargined, 20 ms of latency predicted
+        over, so the vane-margin test's compiled tick serves the unfloored plan). A negative
+        floor is refused."""
+        lower0, upper0 = actuation.control_bounds(params)
+        for floor, want in ((0.0, float(params.thrust_min)), (6.0, 6.0),
+                            (1e3, float(params.thrust_max))):
+            c = mpc.Controller(mpc.MPCConfig(thrust_floor=floor))
+            lower, upper = c.plan_bounds(params)
+            assert float(lower[0]) == pytest.approx(want)
+            np.testing.assert_array_equal(np.asarray(lower[1:]), np.asarray(lower0[1:]))
+            np.testing.assert_array_equal(np.asarray(upper), np.asarray(upper0))
+        with pytest.raises(ValueError, match="thrust_floor"):
+            mpc.MPCConfig(thrust_floor=-1.0)
+        task = _hover_task(params)
+        x = state.make_state((0.0, 0.0, 1.8), quat.from_axis_angle(jnp.array([1.0, 0, 0]), 0.02),
+                             0.0, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 0.0)
+        floored = mpc.Controller(dataclasses.replace(SHORT, thrust_floor=8.0))
+        plain = mpc.Controller(SHORT)  # the vane-margin test's, compiled once
+        cmd_f, _, info_f = tick(floored, task, x, floored.init(task, x))
+        _, _, info_p = tick(plain, task, x, plain.init(task, x))
+        assert float(np.min(np.asarray(info_p.U[:, 0]))) < 8.0 - 1.0
+        assert float(np.min(np.asarray(info_f.U[:, 0]))) >= 8.0 - 1e-9
+        assert float(cmd_f.thrust) >= 8.0 - 1e-9
+        assert int(info_f.status) == ControlStatus.OK
 
 
 def _far_warm_start(params):
@@ -675,10 +699,7 @@ def test_cold_starts_solve_side_by_side_and_keep_the_cheapest(params):
     by_turn = [float(solve(turns, x, cs._replace(turn=jnp.int32(k))).cost) for k in range(2)]
     for k in range(2):  # vmapped and single solves differ by 7e-7
         assert by_turn[k] == pytest.approx(min(costs[0], costs[1 + k]), rel=1e-7)
-    # the two starts' plans cost nearly the same here (6e-3 of 8951), so which start a
-    # turn solved is told apart by the same program with the starts in the other order
-    swapped = mpc.Controller(dataclasses.replace(turns.config, cold_starts=(0.3, 1.0)))
-    assert by_turn[0] != by_turn[1]
-    for k in range(2):
-        assert float(solve(swapped, x, cs._replace(turn=jnp.int32(1 - k))).cost) == (
-            pytest.approx(by_turn[k], rel=1e-12, abs=0.0))
+    # which start a turn solved: the two turns' answers differ (by 6e-3 of 8951 here)
+    # by more than the check's tolerance (rel 1e-7, 9e-4), so a turn that solved the
+    # other cold start would fail it
+    assert abs(min(costs[0], costs[1]) - min(costs[0], costs[2])) > 3e-7 * max(costs), costs
