@@ -612,7 +612,6 @@ class TestShortController:
         assert np.max(np.abs(vanes_a - vanes_c)) > 1e-3
         assert int(a[2].status) == ControlStatus.OK
 
-
     def test_thrust_floor_bounds_the_plans_thrust(self, params, tick):
         """`thrust_floor` F: the plans' thrust bound is max(T_min, min(F, T_max)) and the
         vanes' bounds are unchanged; above its hover target and rising, the unfloored plan
