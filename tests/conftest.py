@@ -19,14 +19,16 @@ def params():
 def _free_compiled_programs():
     """Frees every compiled program once a test file is done.
 
-    Each XLA CPU executable holds about seven memory maps of its own (code, read-only and
-    writable data) until JAX's caches drop it. A pytest worker runs many files one after
-    another, and in a full run a worker's maps grew to 35k and more, against the kernel's
-    `vm.max_map_count` of 65530 on these machines; past it, the next compile cannot map
-    its code and the worker dies with a segfault or an abort and no message. Files
-    compile different programs (a suite-wide persistent cache hit 2 of 315 compiles), so
-    clearing costs almost nothing. Autouse and module-scoped, this is torn down after the
-    file's own module fixtures.
+    Each XLA CPU executable holds memory maps of its own (code, read-only and writable
+    data) until JAX's caches drop it: about seven for a small program, 6k to 7k for one
+    compiled controller tick. A pytest worker runs many files one after another; keeping
+    them, a worker reached 63.7k maps in a full run, against the kernel's
+    `vm.max_map_count` of 65530 on these machines (past it, the next compile cannot map
+    its code and the worker dies with a segfault or an abort and no message; with this
+    fixture the largest was 47.1k, `benchmarks/results/test_suite_profile_cpu.json`).
+    Files compile different programs (a suite-wide persistent cache hit 2 of 315
+    compiles), so clearing costs almost nothing. Autouse and module-scoped, this is torn
+    down after the file's own module fixtures.
     """
     yield
     jax.clear_caches()
